@@ -1,0 +1,79 @@
+"""Colours, shapes and the words of the tabletop world.
+
+The vocabulary is split: TRAIN_* attributes are the targets of action demos; HELDOUT_* ones are
+never targets in split="train" scenes (they may appear as distractors, and they appear in the VQA
+corpus), so a policy's grounding of "pink" or "ball" can only come from the VLM (the paper's
+"pink mug" test).
+"""
+
+from __future__ import annotations
+
+import re
+
+# name -> RGBA; chosen to stay distinguishable at 64x64 under the default lighting.
+COLOUR_RGBA: dict[str, tuple[float, float, float, float]] = {
+    "red": (0.85, 0.10, 0.10, 1.0),
+    "green": (0.10, 0.70, 0.15, 1.0),
+    "blue": (0.10, 0.25, 0.90, 1.0),
+    "yellow": (0.95, 0.85, 0.10, 1.0),
+    "orange": (1.00, 0.50, 0.00, 1.0),
+    "purple": (0.50, 0.10, 0.70, 1.0),
+    "white": (0.95, 0.95, 0.95, 1.0),
+    "black": (0.08, 0.08, 0.08, 1.0),
+    "brown": (0.45, 0.25, 0.08, 1.0),
+    "pink": (1.00, 0.45, 0.75, 1.0),
+    "cyan": (0.10, 0.85, 0.90, 1.0),
+}
+COLOURS: tuple[str, ...] = tuple(COLOUR_RGBA)
+HELDOUT_COLOURS: tuple[str, ...] = ("pink", "cyan")
+TRAIN_COLOURS: tuple[str, ...] = tuple(c for c in COLOURS if c not in HELDOUT_COLOURS)
+
+SHAPES: tuple[str, ...] = ("mug", "cube", "bowl", "can", "ball")
+HELDOUT_SHAPES: tuple[str, ...] = ("ball",)
+TRAIN_SHAPES: tuple[str, ...] = tuple(s for s in SHAPES if s not in HELDOUT_SHAPES)
+
+# Plates are named by colour only when a scene has more than one.
+PLATE_RGBA: dict[str, tuple[float, float, float, float]] = {
+    "grey": (0.62, 0.62, 0.62, 1.0),
+    "white": (0.97, 0.97, 0.97, 1.0),
+    "black": (0.12, 0.12, 0.12, 1.0),
+}
+PLATE_COLOURS: tuple[str, ...] = tuple(PLATE_RGBA)
+
+# Direction words in the project's class order (DESIGN.md §4) and the Scatter control's words.
+DIRECTION_WORDS: tuple[str, ...] = ("forward", "backward", "left", "right", "up", "down")
+SCATTER_WORDS: tuple[str, ...] = ("purple", "seven", "today", "music", "tree", "math")
+
+NUMBER_WORDS: tuple[str, ...] = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight")
+
+_TOKEN_RE = re.compile(r"[a-z]+|[0-9]+|[^\sa-z0-9]")
+
+
+def tokenize_words(text: str) -> list[str]:
+    """Lower-case words with punctuation split off: "Is it red?" -> ["is", "it", "red", "?"]."""
+    return _TOKEN_RE.findall(text.lower())
+
+
+def instruction_for(colour: str, shape: str, plate_colour: str | None = None) -> str:
+    """The instruction template; `plate_colour` is given only when the scene has several plates."""
+    plate = f"the {plate_colour} plate" if plate_colour else "the plate"
+    return f"pick up the {colour} {shape} and place it on {plate}"
+
+
+def world_words() -> list[str]:
+    """Every word of instructions, VQA questions, answers and captions, sorted and unique.
+
+    The tiny VLM's word-level tokenizer is built from this list, so any text the world emits must
+    tokenise (with `tokenize_words`) into these words; tests check that on a generated corpus.
+    """
+    from . import vqa  # local import: vqa builds on the scene module, which imports this one
+
+    words: set[str] = set()
+    for c in COLOURS + PLATE_COLOURS:
+        for s in SHAPES:
+            words.update(tokenize_words(instruction_for(c, s, c)))
+            words.update(tokenize_words(instruction_for(c, s)))
+    words.update(COLOURS, PLATE_COLOURS, SHAPES, DIRECTION_WORDS, SCATTER_WORDS, NUMBER_WORDS)
+    for text in vqa.template_texts():
+        words.update(tokenize_words(text))
+    return sorted(words)
