@@ -1,0 +1,1 @@
+"""Simulated worlds: the embedded tabletop (`sim.tabletop`), perturbation wrappers and adapters."""

@@ -1,0 +1,257 @@
+"""The VQA/caption corpus of the embedded world: file format, writer, reader.
+
+On disk (a folder):
+  meta.json       {"format": "anchoralign-vqa", "version": 1, "image_size", "cameras", "seed",
+                   "heldout_fraction", "n_scenes", "n_items", "splits": {split: {"scenes", "items"}},
+                   "qtypes": {qtype: items}, "answers": {qtype: {answer: items}}, "words": [...]}
+  scenes.parquet  one row per rendered scene: scene_id int32, split string, front binary (PNG),
+                  wrist binary (PNG), scene string (SceneSpec.to_dict() as JSON)
+  qa.parquet      one row per question: scene_id int32, split string, question string,
+                  answer string, qtype string
+Images are stored once per scene (every question of a scene shares them), uint8 RGB, upright.
+Splits are by scene: "train" and "heldout" (no held-out scene is seen in training).
+Texts tokenise into `anchoralign.sim.tabletop.world_words()` (meta.json "words").
+
+`collect_vqa` writes into `<out>.partial` and renames at the end, so an interrupted run never
+leaves a folder that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "anchoralign-vqa"
+VERSION = 1
+CAMERAS = ("front", "wrist")
+SPLITS = ("train", "heldout")
+META_FILE, SCENES_FILE, QA_FILE = "meta.json", "scenes.parquet", "qa.parquet"
+
+
+@dataclass
+class VQAItem:
+    images: dict[str, np.ndarray]  # camera -> uint8 [H, W, 3]
+    question: str
+    answer: str
+    qtype: str
+    scene_id: int
+    split: str
+
+
+@dataclass
+class VQASummary:
+    out: str
+    n_scenes: int
+    n_items: int
+    splits: dict[str, dict[str, int]]
+    qtypes: dict[str, int]
+    wall_time_s: float
+    seconds_per_1000_scenes: float
+    image_size: int
+    seed: int
+    extra: dict = field(default_factory=dict)
+
+
+def encode_png(img: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("corrupt PNG bytes in the VQA corpus")
+    return np.ascontiguousarray(img[..., ::-1])
+
+
+def _prepare_out(out: str | Path, overwrite: bool) -> Path:
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise FileExistsError(f"out={path} is a file; give a folder path")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise FileExistsError(f"out={path} exists and is not empty; pass overwrite=true to replace it or choose another out")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise PermissionError(f"cannot create the parent of out={path}: {e}; choose a writable out") from e
+    return path
+
+
+def collect_vqa(
+    n_scenes: int,
+    out: str | Path,
+    seed: int = 0,
+    image_size: int = 64,
+    heldout_fraction: float = 0.1,
+    overwrite: bool = False,
+    progress: bool = True,
+    per_scene: dict[str, int] | None = None,
+) -> VQASummary:
+    """Render `n_scenes` VQA scenes (front + wrist) and write the corpus folder `out`."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from tqdm import tqdm
+
+    from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv, world_words
+    from anchoralign.sim.tabletop.vqa import QTYPES, sample_vqa_scene, scene_questions
+
+    if isinstance(n_scenes, bool) or int(n_scenes) != n_scenes or n_scenes <= 0:
+        raise ValueError(f"n_scenes must be a positive integer, got {n_scenes!r}")
+    if not 0.0 <= float(heldout_fraction) < 1.0:
+        raise ValueError(f"heldout_fraction must be in [0, 1), got {heldout_fraction}")
+    n_scenes, seed = int(n_scenes), int(seed)
+    path = _prepare_out(out, overwrite)
+    tmp = path.with_name(path.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+
+    t0 = time.perf_counter()
+    n_held = int(round(n_scenes * float(heldout_fraction)))
+    held = set(np.random.default_rng([seed, 7]).permutation(n_scenes)[:n_held].tolist())
+    env = TabletopEnv(TabletopConfig(image_size=int(image_size), n_objects=(2, 7), max_objects=8, cameras=CAMERAS))
+    scenes = {k: [] for k in ("scene_id", "split", "front", "wrist", "scene")}
+    qa = {k: [] for k in ("scene_id", "split", "question", "answer", "qtype")}
+    try:
+        for i in tqdm(range(n_scenes), desc="vqa scenes", disable=not progress):
+            rng = np.random.default_rng([seed, i])
+            split = "heldout" if i in held else "train"
+            scene = sample_vqa_scene(rng)
+            obs = env.reset(i, scene=scene)
+            scenes["scene_id"].append(i)
+            scenes["split"].append(split)
+            for cam in CAMERAS:
+                scenes[cam].append(encode_png(obs.images[cam]))
+            scenes["scene"].append(json.dumps(scene.to_dict()))
+            for item in scene_questions(scene, env.eef_pos, rng, per_scene):
+                qa["scene_id"].append(i)
+                qa["split"].append(split)
+                qa["question"].append(item.question)
+                qa["answer"].append(item.answer)
+                qa["qtype"].append(item.qtype)
+    finally:
+        env.close()
+
+    pq.write_table(
+        pa.table(
+            {
+                "scene_id": pa.array(scenes["scene_id"], pa.int32()),
+                "split": pa.array(scenes["split"], pa.string()),
+                "front": pa.array(scenes["front"], pa.binary()),
+                "wrist": pa.array(scenes["wrist"], pa.binary()),
+                "scene": pa.array(scenes["scene"], pa.string()),
+            }
+        ),
+        tmp / SCENES_FILE,
+    )
+    pq.write_table(
+        pa.table({k: pa.array(v, pa.int32() if k == "scene_id" else pa.string()) for k, v in qa.items()}),
+        tmp / QA_FILE,
+    )
+    qtypes = Counter(qa["qtype"])
+    answers: dict[str, Counter] = {}
+    for q, a in zip(qa["qtype"], qa["answer"]):
+        if q != "caption":
+            answers.setdefault(q, Counter())[a] += 1
+    splits = {
+        s: {"scenes": sum(1 for x in scenes["split"] if x == s), "items": sum(1 for x in qa["split"] if x == s)} for s in SPLITS
+    }
+    wall = time.perf_counter() - t0
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "image_size": int(image_size),
+        "cameras": list(CAMERAS),
+        "seed": seed,
+        "heldout_fraction": float(heldout_fraction),
+        "n_scenes": n_scenes,
+        "n_items": len(qa["question"]),
+        "splits": splits,
+        "qtypes": {q: qtypes.get(q, 0) for q in QTYPES},
+        "answers": {q: dict(c.most_common()) for q, c in answers.items()},
+        "words": world_words(),
+        "wall_time_s": round(wall, 2),
+    }
+    (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
+    if path.exists():
+        shutil.rmtree(path)  # checked above: empty, or overwrite=True
+    tmp.rename(path)
+    return VQASummary(
+        out=str(path),
+        n_scenes=n_scenes,
+        n_items=meta["n_items"],
+        splits=splits,
+        qtypes=meta["qtypes"],
+        wall_time_s=wall,
+        seconds_per_1000_scenes=wall / n_scenes * 1000,
+        image_size=int(image_size),
+        seed=seed,
+    )
+
+
+class VQACorpus:
+    """Items of one split ("train", "heldout" or "all"); images decoded lazily, once per scene."""
+
+    def __init__(self, path: str | Path, split: str = "train"):
+        import pyarrow.parquet as pq
+
+        self.path = Path(path)
+        meta_file = self.path / META_FILE
+        if not meta_file.exists():
+            raise FileNotFoundError(
+                f"{self.path} is not a VQA corpus (no {META_FILE}); build one with `python collect.py kind=vqa out={self.path}`"
+            )
+        self.meta = json.loads(meta_file.read_text())
+        if self.meta.get("format") != FORMAT:
+            raise ValueError(f"{meta_file} has format {self.meta.get('format')!r}, expected {FORMAT!r}")
+        if split not in SPLITS + ("all",):
+            raise ValueError(f"split must be one of {SPLITS + ('all',)}, got {split!r}")
+        self.split = split
+        qa = pq.read_table(self.path / QA_FILE).to_pydict()
+        keep = [i for i, s in enumerate(qa["split"]) if split == "all" or s == split]
+        self._qa = {k: [v[i] for i in keep] for k, v in qa.items()}
+        sc = pq.read_table(self.path / SCENES_FILE, columns=["scene_id", "split", *CAMERAS]).to_pydict()
+        self._png = {
+            sid: {c: sc[c][i] for c in CAMERAS}
+            for i, sid in enumerate(sc["scene_id"])
+            if split == "all" or sc["split"][i] == split
+        }
+        self._decoded: dict[int, dict[str, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return len(self._qa["question"])
+
+    def images(self, scene_id: int) -> dict[str, np.ndarray]:
+        if scene_id not in self._decoded:
+            self._decoded[scene_id] = {c: decode_png(b) for c, b in self._png[scene_id].items()}
+        return self._decoded[scene_id]
+
+    def __getitem__(self, i: int) -> VQAItem:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"item {i} out of range for {len(self)} items")
+        q = self._qa
+        sid = int(q["scene_id"][i])
+        return VQAItem(self.images(sid), q["question"][i], q["answer"][i], q["qtype"][i], sid, q["split"][i])
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self[i]
+
+    @property
+    def scene_ids(self) -> list[int]:
+        return sorted(self._png)
+
+    def texts(self) -> list[str]:
+        return self._qa["question"] + self._qa["answer"]

@@ -1,0 +1,152 @@
+"""Scripted waypoint expert: privileged state in, project-convention actions out.
+
+Phases: approach (above the target, gripper turned to the grasp yaw) -> descend -> close ->
+lift -> carry (above the plate) -> lower -> release -> retreat. Each phase moves the OSC goal
+towards a waypoint with a proportional step; it advances when the waypoint is reached or after a
+per-phase step budget, so an episode never stalls. Purely a function of the sim state, hence
+deterministic for a given seed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from .scene import PLATE_HALF_THICKNESS, TABLE_TOP_Z
+
+POS_UNIT = 0.05  # metres per unit OSC translation action (robosuite's default output_max)
+ROT_UNIT = 0.5  # radians per unit OSC rotation action
+HOVER_Z = TABLE_TOP_Z + 0.11
+CARRY_Z = TABLE_TOP_Z + 0.15
+MUG_CLEAR = 0.9  # rad between the finger-closing axis and the mug handle
+CARRY_SPEED = 0.7  # translation action limit while holding the object (fast carries let it slip)
+ROT_SPEED = 0.6  # rotation action limit
+PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+BUDGET = {"approach": 30, "descend": 20, "close": 8, "lift": 20, "carry": 30, "lower": 20, "release": 6, "retreat": 200}
+
+
+def _wrap(a: float, period: float) -> float:
+    """a wrapped into [-period/2, period/2)."""
+    return (a + period / 2) % period - period / 2
+
+
+def _rot_error(r_goal: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """World-frame axis-angle taking r to r_goal (robosuite's OSC rotation delta is world-frame)."""
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, (r_goal @ r.T).flatten())
+    if q[0] < 0:
+        q = -q
+    v = np.zeros(3)
+    angle = 2.0 * math.atan2(np.linalg.norm(q[1:]), q[0])
+    n = np.linalg.norm(q[1:])
+    if n > 1e-9:
+        v = q[1:] / n * angle
+    return v
+
+
+def _down_rot(closing_yaw: float) -> np.ndarray:
+    """Gripper pointing straight down with its finger-closing axis (site x) at `closing_yaw`."""
+    x = np.array([math.cos(closing_yaw), math.sin(closing_yaw), 0.0])
+    z = np.array([0.0, 0.0, -1.0])
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+class ScriptedExpert:
+    """Solves TabletopEnv scenes from privileged state. Satisfies evaluation.policy_api.RolloutPolicy."""
+
+    chunk_size = 1
+
+    def __init__(self, env, pos_gain: float = 1.0, rot_gain: float = 1.0):
+        self.env = env
+        self.pos_gain, self.rot_gain = pos_gain, rot_gain
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = 0
+        self.phase_steps = 0
+        self._yaw: float | None = None
+
+    @property
+    def phase_name(self) -> str:
+        return PHASES[self.phase]
+
+    def _grasp_yaw(self) -> float:
+        """Finger-closing axis yaw for the target, turning the wrist as little as possible: for the
+        mug, keep the axis at least MUG_CLEAR away from the handle (the fingers then pass beside it);
+        for the cube, align with a face normal (at most 45 degrees); round shapes: any yaw."""
+        env = self.env
+        obj = env.scene.target_object
+        cur = math.atan2(env.eef_rot[1, 0], env.eef_rot[0, 0])
+        q = env.object_quat(env.scene.target)
+        obj_yaw = 2.0 * math.atan2(q[3], q[0])  # objects stay upright: yaw from the z-quaternion
+        if obj.shape == "mug":
+            off = _wrap(cur - obj_yaw, math.pi)  # closing axis relative to the handle direction
+            if abs(off) >= MUG_CLEAR:
+                return cur
+            return cur + (math.copysign(MUG_CLEAR, off if off != 0 else 1.0) - off)
+        if obj.shape == "cube":
+            return cur + _wrap(obj_yaw - cur, math.pi / 2)
+        return cur
+
+    def _advance(self) -> None:
+        self.phase = min(self.phase + 1, len(PHASES) - 1)
+        self.phase_steps = 0
+
+    def act(self, obs=None) -> np.ndarray:
+        env = self.env
+        scene = env.scene
+        if scene is None:
+            raise RuntimeError("reset the env before asking the expert to act")
+        obj = scene.target_object
+        grasp_h = min(obj.height / 2, 0.035)  # height of the grip site above the object bottom
+        eef = env.eef_pos
+        opos = env.object_pos(scene.target)
+        plate = env.plate_pos(scene.target_plate)
+        plate_top = TABLE_TOP_Z + 2 * PLATE_HALF_THICKNESS
+        if self._yaw is None:
+            self._yaw = self._grasp_yaw()
+
+        while True:
+            name = PHASES[self.phase]
+            grip = 1.0 if name in ("close", "lift", "carry", "lower") else 0.0
+            if name == "approach":
+                goal = np.array([opos[0], opos[1], HOVER_Z])
+                done = np.linalg.norm(goal[:2] - eef[:2]) < 0.01 and abs(goal[2] - eef[2]) < 0.03
+            elif name == "descend":
+                goal = np.array([opos[0], opos[1], TABLE_TOP_Z + grasp_h])
+                done = np.linalg.norm(goal - eef) < 0.008
+            elif name == "close":
+                goal = np.array([opos[0], opos[1], TABLE_TOP_Z + grasp_h])
+                done = self.phase_steps >= BUDGET["close"]
+            elif name == "lift":
+                goal = np.array([eef[0], eef[1], CARRY_Z])
+                done = abs(goal[2] - eef[2]) < 0.02
+            elif name == "carry":  # bring the object's centre (not the hand) over the plate: the grip may have slipped
+                goal = np.array([plate[0] + eef[0] - opos[0], plate[1] + eef[1] - opos[1], CARRY_Z])
+                done = np.linalg.norm(goal[:2] - eef[:2]) < 0.012
+            elif name == "lower":
+                goal = np.array([plate[0] + eef[0] - opos[0], plate[1] + eef[1] - opos[1], plate_top + grasp_h + 0.012])
+                done = np.linalg.norm(goal - eef) < 0.01
+            elif name == "release":
+                goal = eef.copy()
+                done = self.phase_steps >= BUDGET["release"]
+            else:  # retreat
+                goal = np.array([eef[0], eef[1], CARRY_Z])
+                done = False
+            if done or self.phase_steps >= BUDGET[name]:
+                if self.phase < len(PHASES) - 1:
+                    self._advance()
+                    continue
+            break
+        self.phase_steps += 1
+        a = np.zeros(7, dtype=np.float32)
+        vmax = CARRY_SPEED if name in ("carry", "lower") else 1.0
+        a[:3] = np.clip(self.pos_gain * (goal - eef) / POS_UNIT, -vmax, vmax)
+        a[3:6] = np.clip(self.rot_gain * _rot_error(_down_rot(self._yaw), env.eef_rot) / ROT_UNIT, -ROT_SPEED, ROT_SPEED)
+        a[6] = grip
+        return a
+
+    def act_chunk(self, obs=None) -> np.ndarray:
+        return self.act(obs)[None, :]

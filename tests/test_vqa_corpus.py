@@ -1,0 +1,147 @@
+"""VQA/caption corpus: answers are right on constructed scenes, round trip, splits, vocabulary."""
+
+import json
+
+import numpy as np
+import pytest
+
+from anchoralign.data.vqa import VQACorpus, collect_vqa, decode_png, encode_png
+from anchoralign.sim.tabletop import SceneSpec, TabletopConfig, TabletopEnv, world_words
+from anchoralign.sim.tabletop.scene import ObjectSpec, PlateSpec
+from anchoralign.sim.tabletop.vocabulary import DIRECTION_WORDS, SCATTER_WORDS, tokenize_words
+from anchoralign.sim.tabletop.vqa import caption, sample_vqa_scene, scene_questions
+
+ALL = {q: 1000 for q in ("colour", "shape", "count", "exist", "relation", "on", "direction", "gripper", "word", "caption")}
+
+
+def _scene():
+    # robot frame: +x forward (away from the base), +y left
+    return SceneSpec(
+        objects=(
+            ObjectSpec("red", "mug", (0.0, 0.20)),  # far left
+            ObjectSpec("blue", "cube", (0.0, -0.20)),  # far right
+            ObjectSpec("pink", "ball", (0.10, 0.0)),  # forward of the plate
+            ObjectSpec("green", "bowl", (-0.10, -0.01)),  # on the plate
+        ),
+        plates=(PlateSpec((-0.10, 0.0)),),
+        split="vqa",
+    )
+
+
+def _qa(scene, eef=(0.0, 0.2, 1.1)):
+    return {(q.question, q.answer) for q in scene_questions(scene, eef, 0, ALL)}
+
+
+def test_answers_on_a_constructed_scene():
+    qa = _qa(_scene())
+    expected = {
+        ("how many objects are on the table ?", "four"),
+        ("how many cubes are there ?", "one"),
+        ("is the red mug left of the blue cube ?", "yes"),
+        ("is the blue cube left of the red mug ?", "no"),
+        ("is the pink ball in front of the plate ?", "yes"),
+        ("is the plate behind the pink ball ?", "yes"),
+        ("which way is the red mug from the blue cube ?", "left"),
+        ("which way is the blue cube from the red mug ?", "right"),
+        ("which way is the pink ball from the plate ?", "forward"),
+        ("which way is the plate from the pink ball ?", "backward"),
+        ("what is on the plate ?", "green bowl"),
+        ("is the green bowl on the plate ?", "yes"),
+        ("which way is the red mug from the gripper ?", "down"),  # the gripper hovers over the mug
+        ("which way is the gripper from the red mug ?", "up"),
+    }
+    missing = expected - qa
+    assert not missing, missing
+    # colour / shape questions come in two phrasings
+    assert {a for q, a in qa if q in ("what colour is the mug ?", "which colour is the mug ?")} == {"red"}
+    assert {a for q, a in qa if q in ("what shape is the pink object ?", "what is the pink object ?")} == {"ball"}
+    wrong = {("is the red mug left of the blue cube ?", "no"), ("which way is the red mug from the blue cube ?", "right")}
+    assert not wrong & qa
+    # ambiguous relations are not asked: mug and cube share x, so no in-front/behind question about them
+    assert not any(q.startswith("is the red mug in front of the blue cube") for q, _ in qa)
+    # the exist questions are true/false as stated
+    for q, a in qa:
+        if q.startswith("is there a "):
+            name = q[len("is there a ") : -2]
+            assert a == ("yes" if name in {o.name for o in _scene().objects} else "no"), q
+
+
+def test_caption_orders_objects_left_to_right():
+    assert caption(_scene()) == "a red mug , a pink ball , a green bowl and a blue cube on the table"
+
+
+def test_answers_are_short_and_in_vocabulary():
+    words = set(world_words())
+    answers_by_type = {}
+    for i in range(300):
+        rng = np.random.default_rng([1, i])
+        s = sample_vqa_scene(rng)
+        for q in scene_questions(s, (-0.1, 0.0, 1.0), rng):
+            assert set(tokenize_words(q.question)) <= words, q
+            assert set(tokenize_words(q.answer)) <= words, q
+            if q.qtype != "caption":
+                assert 1 <= len(q.answer.split()) <= 2, q
+            answers_by_type.setdefault(q.qtype, []).append(q.answer)
+    answers = {a for v in answers_by_type.values() for a in v}
+    assert set(DIRECTION_WORDS) <= answers
+    assert set(SCATTER_WORDS) <= answers
+    # the majority answer of each type is a poor guess
+    for t, v in answers_by_type.items():
+        if t in ("caption",):
+            continue
+        top = max(v.count(a) for a in set(v)) / len(v)
+        assert top < 0.6, (t, top)
+
+
+@pytest.fixture(scope="module")
+def corpus_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("vqa") / "corpus"
+    summary = collect_vqa(n_scenes=12, out=out, seed=3, image_size=32, heldout_fraction=0.25, progress=False)
+    return out, summary
+
+
+def test_corpus_round_trip(corpus_dir):
+    out, summary = corpus_dir
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["n_scenes"] == 12 and meta["splits"]["heldout"]["scenes"] == 3
+    tr, ho = VQACorpus(out, "train"), VQACorpus(out, "heldout")
+    assert len(tr) + len(ho) == summary.n_items == meta["n_items"]
+    assert not set(tr.scene_ids) & set(ho.scene_ids)
+    assert {it.split for it in tr} == {"train"} and {it.split for it in ho} == {"heldout"}
+    # re-render scene 0 and regenerate its questions: the stored corpus holds exactly these
+    sid = 0
+    corpus = VQACorpus(out, "all")
+    rng = np.random.default_rng([3, sid])
+    scene = sample_vqa_scene(rng)
+    env = TabletopEnv(TabletopConfig(image_size=32, n_objects=(2, 7), max_objects=8))
+    try:
+        obs = env.reset(sid, scene=scene)
+        expect = [(q.question, q.answer, q.qtype) for q in scene_questions(scene, env.eef_pos, rng)]
+    finally:
+        env.close()
+    items = [it for it in corpus if it.scene_id == sid]
+    assert [(it.question, it.answer, it.qtype) for it in items] == expect
+    for cam in ("front", "wrist"):
+        img = items[0].images[cam]
+        assert img.dtype == np.uint8 and img.shape == (32, 32, 3)
+        np.testing.assert_array_equal(img, obs.images[cam])
+
+
+def test_png_round_trip_is_lossless():
+    img = np.random.default_rng(0).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(decode_png(encode_png(img)), img)
+
+
+def test_bad_arguments_fail_before_rendering(tmp_path):
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    with pytest.raises(FileExistsError, match="overwrite"):
+        collect_vqa(n_scenes=2, out=tmp_path / "full", progress=False)
+    with pytest.raises(ValueError, match="n_scenes"):
+        collect_vqa(n_scenes=0, out=tmp_path / "new", progress=False)
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "meta.json").write_text(json.dumps({"format": "anchoralign-vqa"}))
+    with pytest.raises(ValueError, match="split"):
+        VQACorpus(tmp_path / "c", "test")
+    with pytest.raises(FileNotFoundError, match="collect.py kind=vqa"):
+        VQACorpus(tmp_path / "missing")
