@@ -12,7 +12,8 @@ augmentation, the DataModule) is source-agnostic:
 
 **Mapping conventions is the reader's job.** Each source maps its own dataset's
 conventions into ours before returning arrays: e.g. a dataset whose gripper is
-``-1 = closed, +1 = open`` (LIBERO RLDS) must return ``(1 - g) / 2``; a dataset with a
+``-1 = closed, +1 = open`` must return ``(1 - g) / 2`` (LIBERO's RLDS actions are the raw
+robosuite values, ``+1 = closed, -1 = open``, so they map as ``(g + 1) / 2``); a dataset with a
 different action layout needs an explicit mapping chosen in its config. Nothing after
 the reader knows which dataset the arrays came from.
 
@@ -105,8 +106,9 @@ def validate_episode_arrays(source: EpisodeSource, ep: int, actions: np.ndarray,
 
 
 # Gripper conventions seen in the wild, named "<value when closed>_<value when open>".
-# Ours is "1_0" (DESIGN.md §4). LIBERO's raw actions are "1_-1" (+1 closes);
-# OpenVLA's RLDS LIBERO set stores "0_1" (0 = closed, 1 = open).
+# Ours is "1_0" (DESIGN.md §4). LIBERO's raw actions, as stored in OpenVLA's RLDS LIBERO
+# set too, are "1_-1" (+1 closes); OpenVLA's `1 - clip(a, 0, 1)` happens only when loading.
+# "0_1" (0 = closed, 1 = open) is what OpenVLA's loader hands its model.
 GRIPPER_CONVENTIONS = ("1_0", "1_-1", "-1_1", "0_1")
 
 

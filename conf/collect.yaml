@@ -1,0 +1,23 @@
+# python collect.py [kind=demos|vqa] [n_episodes=50] [out=PATH] [seed=0] [overwrite=true]
+# Demos: the scripted expert's successful episodes as a LeRobot v3.0 dataset (+ collect_summary.json).
+# VQA: python collect.py kind=vqa n_scenes=2000 out=PATH  (the tiny VLM's pretraining corpus).
+# Unknown keys are rejected (Hydra struct mode); all input is checked before any simulation.
+kind: demos
+n_episodes: 50        # successful episodes to keep (demos)
+n_scenes: 2000        # scenes to render (vqa)
+out: null             # null: <checkout>/data/tabletop (demos) or <checkout>/data/vqa (vqa)
+seed: 0
+image_size: 64
+overwrite: false      # true replaces a non-empty out
+max_steps: 150        # episode step limit (demos)
+max_tries: null       # demos: attempts before giving up; null = 2 * n_episodes + 10
+heldout_fraction: 0.1 # vqa: share of scenes in the held-out split
+codec: av1            # av1 (libsvtav1, LeRobot's default) | h264 (libx264)
+crf: 20               # video quality (lower = better); LeRobot's default is 30
+progress: true
+
+hydra:
+  run:
+    dir: outputs/collect/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  job:
+    chdir: false

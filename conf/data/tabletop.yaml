@@ -1,0 +1,32 @@
+# The embedded tabletop demos (the default). `prepare_data()` collects them into `root`
+# (`python collect.py` with `collect:` below) when no dataset is there yet.
+#   python train.py data=tabletop [data.root=PATH]
+_target_: anchoralign.data.datamodule.AnchorAlignDataModule
+root: ${oc.select:paths.data_dir,data}/tabletop   # <launch dir>/data/tabletop (git-ignored)
+source:
+  _target_: anchoralign.data.lerobot.reader.LeRobotSource
+  _partial_: true          # called as source(root=...) in setup()
+  cameras:
+    front: observation.images.front
+    wrist: observation.images.wrist
+  state_key: observation.state
+  action_key: action
+chunk_size: ${oc.select:action_head.chunk_size,8}  # K: follows the action head
+batch_size: 32
+num_workers: 2             # 2 cores: two persistent workers decode + augment
+val_num_workers: 1
+val_fraction: 0.1          # split by episode, seeded
+seed: 0
+image_size: null           # null keeps the dataset's (64)
+norm_stats: compute        # compute | stats_json | PATH to a NormStats JSON
+augment:                   # VLA-Adapter's; train split only. `data.augment=null` disables.
+  _target_: anchoralign.data.transforms.ImageAugment
+  crop_area: 0.9
+  brightness: 0.2
+  contrast: [0.8, 1.2]
+  saturation: [0.8, 1.2]
+  hue: 0.05
+collect:                   # used only when root holds no dataset
+  n_episodes: 50
+  seed: 0
+  image_size: 64

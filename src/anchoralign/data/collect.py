@@ -1,0 +1,211 @@
+"""`python collect.py`: scripted tabletop demos as a LeRobot v3.0 dataset, or the VQA corpus.
+
+    python collect.py n_episodes=50 out=PATH seed=0 overwrite=false      # kind=demos (default)
+    python collect.py kind=vqa n_scenes=2000 out=PATH
+
+Demos: the scripted expert runs in `TabletopEnv` (split=train) with episode seeds
+``seed * 1_000_003 + attempt``; only successful episodes are written, until `n_episodes`
+are kept (at most `max_tries` attempts). Each kept step pairs the observation with the
+action taken from it. A summary is printed and saved as ``collect_summary.json`` in
+the dataset root. Every check of the config runs before any simulation.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+SUMMARY_FILE = "collect_summary.json"
+KINDS = ("demos", "vqa")
+# Keys `conf/collect.yaml` defines; anything else (e.g. added with `+key=`) is a typo.
+CONFIG_KEYS = {"kind", "n_episodes", "n_scenes", "out", "seed", "image_size", "overwrite", "max_steps",
+               "max_tries", "heldout_fraction", "codec", "crf", "progress"}
+EPISODE_SEED_STRIDE = 1_000_003
+
+
+class CollectConfigError(ValueError):
+    """Bad collect input, raised before any simulation; the message says what to change."""
+
+
+@dataclass
+class CollectSummary:
+    kind: str
+    out: str
+    episodes_tried: int
+    episodes_kept: int
+    expert_success_rate: float
+    frames: int
+    wall_time_s: float
+    env_steps: int
+    env_steps_per_s: float  # env.step incl. rendering both cameras, excluding encoding
+    seed: int
+    image_size: int
+    kept_seeds: list[int] = field(default_factory=list)
+    mean_episode_length: float = 0.0
+
+    def table(self) -> str:
+        rows = [("episodes tried", self.episodes_tried), ("episodes kept", self.episodes_kept),
+                ("expert success rate", f"{self.expert_success_rate:.1%}"), ("frames", self.frames),
+                ("mean episode length", f"{self.mean_episode_length:.1f}"),
+                ("env steps/s (2 cameras)", f"{self.env_steps_per_s:.1f}"),
+                ("wall time", f"{self.wall_time_s:.1f} s"), ("dataset", self.out)]
+        w = max(len(r[0]) for r in rows)
+        return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def default_out(kind: str) -> Path:
+    from anchoralign.data.datamodule import default_data_dir
+
+    return default_data_dir() / ("tabletop" if kind == "demos" else "vqa")
+
+
+def check_output_dir(out: str | Path | None, overwrite: bool, kind: str = "demos") -> Path:
+    """Resolve `out` and make sure we may write there; raises CollectConfigError otherwise."""
+    path = Path(out).expanduser().resolve() if out not in (None, "") else default_out(kind)
+    if path.exists() and not path.is_dir():
+        raise CollectConfigError(f"out={path} exists and is a file: choose a directory path for out=")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise CollectConfigError(
+            f"out={path} exists and is not empty: pass overwrite=true to replace it, or choose another out=")
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=parent, prefix=".write-probe-")  # the writer's temp dir goes here
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise CollectConfigError(
+            f"out={path} is not writable ({e.strerror or e}): choose an out= in a directory you can write") from e
+    return path
+
+
+def _positive_int(name: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
+        raise CollectConfigError(f"{name} must be a positive integer, got {v!r}: set e.g. {name}=50")
+    return int(v)
+
+
+def collect_demos(n_episodes: int = 50, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
+                  overwrite: bool = False, max_steps: int = 150, max_tries: int | None = None,
+                  codec: str = "av1", crf: int = 20, progress: bool = True) -> CollectSummary:
+    """Run the scripted expert and write its successful episodes as a LeRobot v3.0 dataset."""
+    n_episodes = _positive_int("n_episodes", n_episodes)
+    image_size = _positive_int("image_size", image_size)
+    max_steps = _positive_int("max_steps", max_steps)
+    max_tries = _positive_int("max_tries", max_tries) if max_tries is not None else 2 * n_episodes + 10
+    if max_tries < n_episodes:
+        raise CollectConfigError(f"max_tries={max_tries} < n_episodes={n_episodes}: raise max_tries or leave it null")
+    if codec not in ("av1", "h264"):
+        raise CollectConfigError(f"codec={codec!r}: use codec=av1 or codec=h264")
+    path = check_output_dir(out, overwrite)
+
+    # Heavy imports only now: bad input above fails in milliseconds.
+    from tqdm.auto import tqdm
+
+    from anchoralign.data.lerobot.layout import IMAGE_PREFIX
+    from anchoralign.data.lerobot.writer import LeRobotWriter
+    from anchoralign.sim.tabletop import ScriptedExpert, TabletopConfig, TabletopEnv
+
+    t_start = time.perf_counter()
+    env = TabletopEnv(TabletopConfig(image_size=image_size, max_steps=max_steps, split="train"))
+    cams = {IMAGE_PREFIX + c: (image_size, image_size) for c in env.cfg.cameras}
+    tried = kept = steps = frames = 0
+    sim_time = 0.0
+    kept_seeds: list[int] = []
+    try:
+        with LeRobotWriter(path, cams, fps=env.cfg.control_freq, codec=codec, crf=crf, overwrite=overwrite) as w, \
+                tqdm(total=n_episodes, desc="collect demos", unit="ep", disable=not progress) as bar:
+            while kept < n_episodes and tried < max_tries:
+                ep_seed = seed * EPISODE_SEED_STRIDE + tried
+                tried += 1
+                t0 = time.perf_counter()
+                obs = env.reset(ep_seed)
+                expert = ScriptedExpert(env)
+                imgs: dict[str, list[np.ndarray]] = {c: [] for c in env.cfg.cameras}
+                states, actions = [], []
+                success = done = False
+                while not done:
+                    a = np.asarray(expert.act(obs), dtype=np.float32)
+                    for c in imgs:
+                        imgs[c].append(obs.images[c])
+                    states.append(obs.proprio)
+                    actions.append(a)
+                    obs, success, done, _ = env.step(a)
+                    steps += 1
+                sim_time += time.perf_counter() - t0
+                if success:
+                    w.add_episode(env.instruction, np.stack(states), np.stack(actions),
+                                  {IMAGE_PREFIX + c: np.stack(v) for c, v in imgs.items()})
+                    kept += 1
+                    frames += len(actions)
+                    kept_seeds.append(ep_seed)
+                    bar.update(1)
+                bar.set_postfix(tried=tried, success=f"{kept / tried:.0%}")
+            if kept == 0:
+                raise RuntimeError(f"the expert failed all {tried} episodes; nothing written to {path}")
+            if kept < n_episodes:
+                print(f"warning: kept only {kept}/{n_episodes} episodes after max_tries={max_tries} attempts")
+    finally:
+        env.close()
+    summary = CollectSummary(
+        kind="demos", out=str(path), episodes_tried=tried, episodes_kept=kept,
+        expert_success_rate=kept / tried, frames=frames, wall_time_s=time.perf_counter() - t_start,
+        env_steps=steps, env_steps_per_s=steps / max(sim_time, 1e-9), seed=int(seed), image_size=image_size,
+        kept_seeds=kept_seeds, mean_episode_length=frames / kept)
+    (path / SUMMARY_FILE).write_text(json.dumps(asdict(summary), indent=2))
+    return summary
+
+
+def collect_vqa_corpus(n_scenes: int, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
+                       heldout_fraction: float = 0.1, overwrite: bool = False, progress: bool = True) -> Any:
+    """Validate, then hand over to the world's VQA renderer (`anchoralign.data.vqa.collect_vqa`)."""
+    n_scenes = _positive_int("n_scenes", n_scenes)
+    image_size = _positive_int("image_size", image_size)
+    if not 0 <= float(heldout_fraction) < 1:
+        raise CollectConfigError(f"heldout_fraction must be in [0, 1), got {heldout_fraction}")
+    path = check_output_dir(out, overwrite, kind="vqa")
+    from anchoralign.data.vqa import collect_vqa
+
+    t0 = time.perf_counter()
+    result = collect_vqa(n_scenes=n_scenes, out=path, seed=seed, image_size=image_size,
+                         heldout_fraction=heldout_fraction, overwrite=overwrite, progress=progress)
+    summary = {"kind": "vqa", "out": str(path), "n_scenes": n_scenes, "wall_time_s": time.perf_counter() - t0}
+    if is_dataclass(result):
+        summary["result"] = asdict(result)
+    elif isinstance(result, Mapping):
+        summary["result"] = dict(result)
+    if path.is_dir() and not (path / SUMMARY_FILE).exists():
+        (path / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, default=str))
+    return summary
+
+
+def run_collect(cfg: Mapping[str, Any]) -> Any:
+    """The body of `collect.py`: check the config, dispatch on `kind`, print the summary."""
+    cfg = dict(cfg)
+    unknown = sorted(set(cfg) - CONFIG_KEYS)
+    if unknown:
+        raise CollectConfigError(f"unknown collect option(s) {unknown}: valid options are {sorted(CONFIG_KEYS)}")
+    kind = cfg.get("kind", "demos")
+    if kind == "demos":
+        s = collect_demos(n_episodes=cfg.get("n_episodes", 50), out=cfg.get("out"), seed=cfg.get("seed", 0),
+                          image_size=cfg.get("image_size", 64), overwrite=bool(cfg.get("overwrite", False)),
+                          max_steps=cfg.get("max_steps", 150), max_tries=cfg.get("max_tries"),
+                          codec=cfg.get("codec", "av1"), crf=cfg.get("crf", 20),
+                          progress=bool(cfg.get("progress", True)))
+        print(s.table())
+        return s
+    if kind == "vqa":
+        s = collect_vqa_corpus(n_scenes=cfg.get("n_scenes", 2000), out=cfg.get("out"), seed=cfg.get("seed", 0),
+                               image_size=cfg.get("image_size", 64),
+                               heldout_fraction=cfg.get("heldout_fraction", 0.1),
+                               overwrite=bool(cfg.get("overwrite", False)), progress=bool(cfg.get("progress", True)))
+        print(json.dumps(s, indent=2, default=str))
+        return s
+    raise CollectConfigError(f"kind={kind!r}: use kind=demos (scripted action demos) or kind=vqa (VQA corpus)")

@@ -1,0 +1,145 @@
+"""collect.py: only successful episodes are written, the summary, the real world end to end."""
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+import anchoralign.sim.tabletop as tabletop
+from anchoralign.data.collect import EPISODE_SEED_STRIDE, SUMMARY_FILE, collect_demos
+from anchoralign.data.lerobot import layout as L
+from anchoralign.data.lerobot.check import check_dataset
+from anchoralign.data.lerobot.reader import LeRobotSource
+
+
+@dataclass
+class _Obs:
+    images: dict
+    proprio: np.ndarray
+    instruction: str = ""
+
+
+@dataclass
+class _Cfg:
+    image_size: int = 16
+    max_steps: int = 12
+    split: str = "train"
+    control_freq: int = 20
+    cameras: tuple = ("front", "wrist")
+
+
+class FakeEnv:
+    """Episodes with an odd seed fail (time out); even seeds succeed after 5 + seed % 4 steps."""
+
+    def __init__(self, cfg):
+        self.cfg = _Cfg(image_size=cfg.image_size, max_steps=cfg.max_steps, split=cfg.split)
+        self.closed = False
+
+    def reset(self, seed):
+        self.seed, self.t = seed, 0
+        self.instruction = f"pick up the thing {seed % 2}"
+        return self._obs()
+
+    def _obs(self):
+        s = self.cfg.image_size
+        img = np.full((s, s, 3), (self.t * 20) % 256, np.uint8)
+        return _Obs({"front": img, "wrist": 255 - img}, np.full(8, self.t, np.float32), self.instruction)
+
+    def step(self, action):
+        self.t += 1
+        success = self.seed % 2 == 0 and self.t >= 5 + self.seed % 4
+        done = success or self.t >= self.cfg.max_steps
+        return self._obs(), success, done, {}
+
+    def close(self):
+        self.closed = True
+
+
+class FakeExpert:
+    def __init__(self, env):
+        self.env = env
+
+    def act(self, obs):
+        return np.array([0.1, -0.2, 0.3, 0, 0, 0, float(self.env.t >= 3)], np.float32)
+
+
+def test_only_successes_are_written(tmp_path, monkeypatch):
+    monkeypatch.setattr(tabletop, "TabletopEnv", FakeEnv)
+    monkeypatch.setattr(tabletop, "ScriptedExpert", FakeExpert)
+    out = tmp_path / "demos"
+    s = collect_demos(n_episodes=3, out=out, seed=0, image_size=16, max_steps=12, progress=False)
+    # seeds 0..5: the odd ones fail, so 3 kept needs 5 tries (0, 2, 4 succeed)
+    assert (s.episodes_tried, s.episodes_kept) == (5, 3)
+    assert s.expert_success_rate == pytest.approx(0.6)
+    assert s.kept_seeds == [0, 2, 4]
+    lengths = [5, 7, 5]  # 5 + seed % 4
+    assert s.frames == sum(lengths) and s.env_steps == sum(lengths) + 2 * 12
+    saved = json.loads((out / SUMMARY_FILE).read_text())
+    assert saved["episodes_kept"] == 3 and saved["episodes_tried"] == 5 and saved["wall_time_s"] > 0
+    src = LeRobotSource(out)
+    assert [src.episode_length(e) for e in range(3)] == lengths
+    assert src.instruction(0) == "pick up the thing 0"
+    # step t pairs the observation before the action with that action
+    np.testing.assert_array_equal(src.states(1)[:, 0], np.arange(7))
+    np.testing.assert_array_equal(src.actions(1)[:, 6], (np.arange(7) >= 3).astype(np.float32))
+    assert check_dataset(out).ok
+
+
+def test_seed_offsets_are_distinct(tmp_path, monkeypatch):
+    monkeypatch.setattr(tabletop, "TabletopEnv", FakeEnv)
+    monkeypatch.setattr(tabletop, "ScriptedExpert", FakeExpert)
+    s = collect_demos(n_episodes=1, out=tmp_path / "d", seed=2, image_size=16, max_steps=12, progress=False)
+    assert s.kept_seeds == [2 * EPISODE_SEED_STRIDE]
+
+
+def test_gives_up_after_max_tries(tmp_path, monkeypatch):
+    class NeverEnv(FakeEnv):
+        def reset(self, seed):
+            return super().reset(2 * seed + 1)  # always an odd (failing) seed
+
+    monkeypatch.setattr(tabletop, "TabletopEnv", NeverEnv)
+    monkeypatch.setattr(tabletop, "ScriptedExpert", FakeExpert)
+    with pytest.raises(RuntimeError, match="failed all 4"):
+        collect_demos(n_episodes=2, out=tmp_path / "d", max_tries=4, image_size=16, max_steps=6, progress=False)
+    assert not (tmp_path / "d" / L.INFO_PATH).exists()
+    assert not any(p.name.startswith(".d.tmp") for p in tmp_path.iterdir())
+
+
+def test_real_world_one_episode(tmp_path):
+    """The real TabletopEnv + ScriptedExpert, one episode at 32 px."""
+    out = tmp_path / "real"
+    s = collect_demos(n_episodes=1, out=out, seed=0, image_size=32, progress=False)
+    assert s.episodes_kept == 1 and s.episodes_tried >= 1
+    rep = check_dataset(out)
+    assert rep.ok, rep.problems
+    info = json.loads((out / L.INFO_PATH).read_text())
+    assert info["codebase_version"] == "v3.0" and info["features"]["observation.images.front"]["shape"] == [32, 32, 3]
+    src = LeRobotSource(out)
+    assert src.episode_length(0) == s.frames <= 150
+    assert "pick up" in src.instruction(0)
+    g = src.actions(0)[:, 6]
+    assert g.min() >= 0 and g.max() <= 1  # project gripper convention
+
+
+def test_interrupted_collection_leaves_nothing_complete(tmp_path, monkeypatch):
+    class InterruptedEnv(FakeEnv):
+        def reset(self, seed):
+            if seed >= 2:
+                raise KeyboardInterrupt  # Ctrl-C during the third episode
+            return super().reset(0)
+
+    monkeypatch.setattr(tabletop, "TabletopEnv", InterruptedEnv)
+    monkeypatch.setattr(tabletop, "ScriptedExpert", FakeExpert)
+    with pytest.raises(KeyboardInterrupt):
+        collect_demos(n_episodes=5, out=tmp_path / "d", image_size=16, max_steps=12, progress=False)
+    assert list(tmp_path.iterdir()) == []  # neither the dataset nor its temp dir
+
+
+def test_stale_temp_dir_of_a_killed_writer_is_removed(tmp_path):
+    from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+
+    stale = tmp_path / ".d.tmp-999999999-deadbeef"  # no such pid
+    (stale / "meta").mkdir(parents=True)
+    write_synthetic_dataset(tmp_path / "d", n_episodes=1, image_size=16)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
