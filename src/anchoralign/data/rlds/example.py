@@ -135,3 +135,69 @@ def encode_example(features: Mapping[str, Sequence[bytes] | np.ndarray]) -> byte
                 "pass a numeric numpy array or a list of bytes/str"
             )
     return ex.SerializeToString(deterministic=True)
+
+
+# ------------------------------------------------------------------------------ wire-level byte spans
+# Random access to one frame should not parse a multi-MB episode. These few lines walk the wire format
+# (https://protobuf.dev/programming-guides/encoding/) of Example → Features → map entry → Feature →
+# BytesList and return where each bytes value sits inside the serialized record.
+
+
+def _varint(buf: memoryview, pos: int) -> tuple[int, int]:
+    result = shift = 0
+    while True:
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if b < 0x80:
+            return result, pos
+        shift += 7
+        if shift > 63:
+            raise ValueError("malformed varint")
+
+
+def _fields(buf: memoryview, start: int, end: int):
+    """Yield ``(field_number, value_start, value_end)`` for the length-delimited fields of one message."""
+    pos = start
+    while pos < end:
+        tag, pos = _varint(buf, pos)
+        wire = tag & 7
+        if wire == 2:
+            n, pos = _varint(buf, pos)
+            if pos + n > end:
+                raise ValueError("field runs past the end of its message")
+            yield tag >> 3, pos, pos + n
+            pos += n
+        elif wire == 0:
+            _, pos = _varint(buf, pos)
+        elif wire == 1:
+            pos += 8
+        elif wire == 5:
+            pos += 4
+        else:
+            raise ValueError(f"unsupported wire type {wire}")
+
+
+def bytes_list_spans(data: bytes, keys: Sequence[str]) -> dict[str, list[tuple[int, int]]]:
+    """``(start, length)`` inside ``data`` of every ``bytes_list`` value of the wanted feature keys."""
+    buf, wanted, out = memoryview(data), set(keys), {}
+    for f1, a1, b1 in _fields(buf, 0, len(buf)):  # Example.features
+        if f1 != 1:
+            continue
+        for f2, a2, b2 in _fields(buf, a1, b1):  # Features.feature (map entries)
+            if f2 != 1:
+                continue
+            key, value = None, None
+            for f3, a3, b3 in _fields(buf, a2, b2):
+                if f3 == 1:
+                    key = bytes(buf[a3:b3]).decode("utf-8")
+                elif f3 == 2:
+                    value = (a3, b3)
+            if key not in wanted or value is None:
+                continue
+            spans: list[tuple[int, int]] = []
+            for f4, a4, b4 in _fields(buf, *value):  # Feature.bytes_list
+                if f4 == 1:
+                    spans.extend((a5, b5 - a5) for f5, a5, b5 in _fields(buf, a4, b4) if f5 == 1)
+            out[key] = spans
+    return out

@@ -21,6 +21,8 @@ from typing import BinaryIO, Iterator
 import crc32c as _crc32c
 import numpy as np
 
+from anchoralign.data.episodes import DatasetFormatError
+
 _HEADER = struct.Struct("<QI")  # length, masked crc of the 8 length bytes
 _FOOTER = struct.Struct("<I")
 _MASK_DELTA = 0xA282EAD8
@@ -28,8 +30,19 @@ _MASK_DELTA = 0xA282EAD8
 _INDEX_VERSION = "v1"
 
 
-class TFRecordError(ValueError):
-    """A TFRecord file is corrupt or truncated. The message names the file, record and offset."""
+class TFRecordError(DatasetFormatError):
+    """A TFRecord file is corrupt or truncated. The message names the file, record and byte offset."""
+
+    def __init__(self, path, record_index: int | None, offset: int, problem: str):
+        self.record_index = record_index
+        self.offset = offset
+        where = f"byte offset {offset}"
+        if record_index is not None:
+            where = f"record {record_index} ({where})"
+        super().__init__(
+            path, where, f"corrupt TFRecord: {problem}",
+            "the file is damaged or incomplete; re-download or re-generate this shard",
+        )
 
 
 def masked_crc32c(data: bytes) -> int:
@@ -38,10 +51,7 @@ def masked_crc32c(data: bytes) -> int:
 
 
 def _bad(path: Path | str, index: int, offset: int, what: str) -> TFRecordError:
-    return TFRecordError(
-        f"corrupt TFRecord {path}: record {index} at byte offset {offset}: {what}. "
-        "The file is damaged or incomplete; re-download or re-generate this shard."
-    )
+    return TFRecordError(path, index, offset, what)
 
 
 def _read_header(f: BinaryIO, path, index: int, offset: int, file_size: int) -> int | None:
@@ -144,7 +154,7 @@ def scan_index(path: str | os.PathLike) -> np.ndarray:
 def default_cache_dir() -> Path:
     env = os.environ.get("ANCHORALIGN_CACHE_DIR")
     base = Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "anchoralign"
-    return base / "tfrecord_index"
+    return base / "rlds_cache"
 
 
 def load_index(path: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> np.ndarray:
@@ -212,6 +222,19 @@ class TFRecordFile:
         if got != length:
             raise _bad(self.path, i, offset, f"length {got} differs from the index ({length}); delete the index cache")
         return _read_body(f, self.path, i, offset, length, self.verify)
+
+    def data_offset(self, i: int) -> int:
+        """Where record ``i``'s payload starts in the file."""
+        return int(self.index[i, 0]) + 12
+
+    def read_span(self, offset: int, length: int) -> bytes:
+        """``length`` bytes at an absolute file offset (a piece of a payload; no CRC covers it alone)."""
+        f = self._handle()
+        f.seek(offset)
+        data = f.read(length)
+        if len(data) != length:
+            raise TFRecordError(self.path, None, offset, f"truncated: wanted {length} bytes, got {len(data)}")
+        return data
 
     def close(self) -> None:
         if self._f is not None:
