@@ -28,7 +28,7 @@ class BackboneOutput:
     final_hidden: torch.Tensor  # [B, T, d] output of the final norm (what the LM head reads)
     inputs_embeds: torch.Tensor  # [B, T, d] the decoder's input embeddings
     attention_mask: torch.Tensor  # [B, T] long, 0 on padding
-    position_ids: torch.Tensor  # [B, T] long
+    position_ids: torch.Tensor  # [B, T] long; [3, B, T] for M-RoPE (Qwen2.5-VL): slice with [..., :P]
     vision_mask: torch.Tensor  # [B, T] bool
     text_mask: torch.Tensor  # [B, T] bool
     appended_mask: torch.Tensor  # [B, T] bool
@@ -72,13 +72,20 @@ class VLMBackbone(nn.Module):
 
     @contextlib.contextmanager
     def adapters_disabled(self) -> Iterator[None]:
-        """Within this context the network is the pretrained one (LoRA adapters off)."""
-        yield
+        """Within this context the network is the pretrained one (LoRA adapters off).
+
+        Works for any backbone with peft LoRA layers injected in place (lora.apply_lora); a
+        backbone without adapters is already the pretrained network.
+        """
+        from .lora import adapters_disabled
+
+        with adapters_disabled(self):
+            yield
 
     # --- what alignment and the language probe need ----------------------------------
     @property
     def tokenizer(self):  # a transformers PreTrainedTokenizerFast
-        raise NotImplementedError
+        return self._tokenizer
 
     @property
     def lm_head(self) -> nn.Module:
@@ -86,9 +93,80 @@ class VLMBackbone(nn.Module):
 
     def token_id(self, word: str) -> int:
         """The id of `word` as a single token; raises ValueError if it is not one token."""
-        raise NotImplementedError
+        from .tokenizer import single_token_id
+
+        return single_token_id(self.tokenizer, word)
 
     @torch.no_grad()
     def generate(self, images: torch.Tensor, questions: Sequence[str], max_new_tokens: int = 8) -> list[str]:
         """Greedy answers to questions about the images (VQA / diagnostic language probe)."""
         raise NotImplementedError
+
+    # --- added by the backbone owner (H4); the fields above keep their meaning ------------
+    def answer_loss(self, images: torch.Tensor, questions: Sequence[str], answers: Sequence[str]) -> torch.Tensor:
+        """Mean next-token cross-entropy of `answers` (+ end-of-turn token) given images and questions.
+
+        This is the pretraining / co-training language loss; questions use the same chat layout as
+        `generate`, so what this loss teaches is what `generate` answers.
+        """
+        raise NotImplementedError
+
+    def check_images(self, images: torch.Tensor, batch: int) -> None:
+        """Images must be [B, num_cameras, 3, H, W] for B prompts; the error says what differs."""
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be [B, N_cam, 3, H, W] float in [0, 1]; got shape {tuple(images.shape)}")
+        if images.shape[1] != self.num_cameras:
+            names = getattr(self, "camera_names", None)
+            which = f" ({', '.join(names)})" if names else ""
+            raise ValueError(
+                f"got {images.shape[1]} images per sample but this backbone is configured for "
+                f"num_cameras={self.num_cameras}{which}; pass exactly that many"
+            )
+        if images.shape[0] != batch:
+            raise ValueError(f"{images.shape[0]} image sets for {batch} prompts")
+
+    def decode_answer(self, ids: Sequence[int], end_id: int) -> str:
+        """Generated ids up to the end-of-turn token, as text."""
+        ids = list(ids)
+        ids = ids[: ids.index(end_id)] if end_id in ids else ids
+        return self.tokenizer.decode(ids, skip_special_tokens=True).strip()
+
+    def freeze_lm_head(self) -> None:
+        """Freeze the LM head (alignment reads through it frozen); tied input embeddings freeze with it."""
+        for p in self.lm_head.parameters():
+            p.requires_grad_(False)
+
+
+def run_decoder(
+    decoder: nn.Module,
+    layers: Sequence[nn.Module],
+    inputs_embeds: torch.Tensor,
+    attention_mask: torch.Tensor,
+    position_ids: torch.Tensor,
+) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
+    """Run an HF decoder (no LM head) and return (raw output of every layer, final-norm output).
+
+    Layer outputs are captured with forward hooks because HF's `output_hidden_states` replaces the
+    last entry with the final-norm output; the contract wants every layer raw plus `final_hidden`.
+    """
+    outs: list[torch.Tensor] = []
+
+    def hook(_m, _args, out):
+        outs.append(out[0] if isinstance(out, tuple) else out)
+
+    handles = [layer.register_forward_hook(hook) for layer in layers]
+    try:
+        res = decoder(
+            inputs_embeds=inputs_embeds, attention_mask=attention_mask, position_ids=position_ids, use_cache=False
+        )
+    finally:
+        for h in handles:
+            h.remove()
+    if len(outs) != len(layers):
+        raise RuntimeError(f"captured {len(outs)} layer outputs for {len(layers)} decoder layers")
+    return tuple(outs), res.last_hidden_state
+
+
+def left_pad_positions(attention_mask: torch.Tensor) -> torch.Tensor:
+    """Position ids for a LEFT-padded batch: 0 at the first real token, padding clamped to 0."""
+    return (attention_mask.long().cumsum(-1) - 1).clamp(min=0)

@@ -1,0 +1,37 @@
+# @package _global_
+# Pretrain the tiny VLM on the embedded world's VQA/caption corpus:
+#   python train.py +experiment=pretrain_vlm [pretrain.install=true]
+# Reproduces src/anchoralign/assets/tiny_vlm/ (install=true copies <run>/export/backbone there).
+task: pretrain_vlm
+seed: 0
+
+pretrain:
+  corpus_dir: data/vqa          # relative to the launch directory; generated when absent
+  generate: true                # build the corpus with anchoralign.data.vqa.collect_vqa if missing
+  n_scenes: 6000
+  corpus_seed: 0
+  image_size: 64
+  heldout_fraction: 0.1
+  train_split: train
+  eval_split: heldout
+  max_train_items: null
+  max_eval_items: null
+  num_cameras: 2
+  scenes_per_batch: 8          # a batch is 8 scenes x ~19 questions, packed one sequence per scene
+  eval_batch_size: 128
+  max_eval_questions: null
+  lr: 2.0e-3
+  loss_weighting: question      # per-question mean: a caption weighs as much as a one-word answer
+  weight_decay: 0.01
+  warmup_steps: 60
+  max_steps: 900
+  max_time_min: 28              # safety cap on a shared CPU (the schedule assumes max_steps)
+  grad_clip: 1.0
+  val_every: 300                # steps between validation passes (loss + greedy accuracy)
+  val_batches: 4
+  val_generate_items: 256
+  accelerator: cpu              # auto: a GPU when there is one (the same recipe, minutes instead of hours)
+  num_threads: 1               # on a shared 2-core CPU one thread is ~10x faster than two (no barrier stalls)
+  progress: true
+  install: false
+  init_from: null                # a backbone folder to continue from (null = random init)

@@ -1,0 +1,65 @@
+"""The tiny VLM: the Prismatic-style composite at a CPU size, and the shipped pretrained weights.
+
+Sizes: 64x64 images, patch 8 -> 64 patches per image per tower; two 2-layer towers of width 64;
+fused 128-d patches; a 4-layer Qwen2 LM of width 128 with GQA (4 query heads, 2 KV heads).
+Both towers use their last block (`vision_feature_layer=-1`): with 2 layers, Prismatic's
+"second-to-last block" would leave half of each tower unused.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import torch
+
+from .prismatic import PrismaticBackbone, PrismaticConfig
+from .tokenizer import build_tiny_tokenizer
+
+ASSET_DIR_NAME = "tiny_vlm"
+
+
+def tiny_config(vocab_size: int, num_cameras: int = 2, image_size: int = 64) -> PrismaticConfig:
+    tower = dict(
+        hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2,
+        image_size=image_size, patch_size=8, layer_norm_eps=1e-6,
+    )
+    llm = dict(
+        vocab_size=vocab_size, hidden_size=128, intermediate_size=384, num_hidden_layers=4,
+        num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=1024, rms_norm_eps=1e-6,
+        tie_word_embeddings=True, rope_parameters={"rope_theta": 10000.0, "rope_type": "default"},
+        pad_token_id=0, eos_token_id=0,
+    )
+    return PrismaticConfig(
+        dino={**tower, "num_register_tokens": 0, "layerscale_value": 1.0},
+        siglip=dict(tower, hidden_act="gelu_pytorch_tanh"),
+        llm=llm,
+        num_cameras=num_cameras,
+        image_size=image_size,
+        vision_feature_layer=-1,
+        prompt_style="plain",
+        resize_mode="bilinear",
+        camera_names=["front", "wrist"][:num_cameras] if num_cameras <= 2 else [f"cam{i}" for i in range(num_cameras)],
+    )
+
+
+def build_tiny_vlm(seed: int = 0, num_cameras: int = 2, tokenizer=None) -> PrismaticBackbone:
+    """A randomly initialised tiny VLM (what pretraining starts from and tests build)."""
+    tokenizer = tokenizer or build_tiny_tokenizer()
+    torch.manual_seed(seed)
+    return PrismaticBackbone(tiny_config(len(tokenizer), num_cameras=num_cameras), tokenizer)
+
+
+def tiny_vlm_asset_dir() -> Path:
+    return Path(str(resources.files("anchoralign") / "assets" / ASSET_DIR_NAME))
+
+
+def load_tiny_vlm(path: str | Path | None = None) -> PrismaticBackbone:
+    """The shipped pretrained tiny VLM (or a folder written by pretraining / save_pretrained)."""
+    path = Path(path) if path is not None else tiny_vlm_asset_dir()
+    if not (path / "model.safetensors").exists():
+        raise FileNotFoundError(
+            f"no pretrained tiny VLM at {path}; run `python train.py +experiment=pretrain_vlm` and copy its "
+            "backbone folder there (or pass the folder it wrote)"
+        )
+    return PrismaticBackbone.from_pretrained(path)

@@ -1,0 +1,241 @@
+"""Pretraining of the tiny VLM on the embedded world's VQA/caption corpus.
+
+`python train.py +experiment=pretrain_vlm` -> `run_pretrain(cfg)`: builds the tiny Prismatic-style
+composite from random weights, trains the whole network with the next-token loss on the answers
+(captions are answers to a describe-question), logs to TensorBoard in `<run>/tb`, scores the
+held-out split, and writes a self-contained backbone folder `<run>/export/backbone` (config.json,
+model.safetensors, tokenizer/) that `load_tiny_vlm(path)` reads. With `pretrain.install: true`
+the folder is also copied to `src/anchoralign/assets/tiny_vlm/` (what `backbone=tiny_vlm` loads).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from anchoralign.evaluation.vqa import VQAExample, images_to_tensor, open_corpus, score_examples
+
+
+def resolve_path(p: str | Path) -> Path:
+    """Relative paths are relative to where the command was started (Hydra may change cwd)."""
+    p = Path(str(p))
+    if p.is_absolute():
+        return p
+    try:
+        from hydra.utils import get_original_cwd
+
+        return Path(get_original_cwd()) / p
+    except (ImportError, ValueError):
+        return Path.cwd() / p
+
+
+def run_dir_from_cfg(cfg) -> Path:
+    out = cfg.get("out_dir") if hasattr(cfg, "get") else None  # explicit (scripts, tests)
+    if not out:
+        try:
+            out = cfg.paths.output_dir
+        except Exception:  # noqa: BLE001 - no paths group, or ${hydra:...} outside a Hydra app
+            out = None
+    if not out:
+        try:
+            from hydra.core.hydra_config import HydraConfig
+
+            out = HydraConfig.get().runtime.output_dir
+        except (ImportError, ValueError):
+            out = Path.cwd() / "outputs" / time.strftime("pretrain_vlm_%Y%m%d_%H%M%S")
+    out = Path(str(out))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+class SceneQADataset(Dataset):
+    """The corpus in memory, one entry per scene: uint8 images (small at 64x64) and its questions.
+
+    Batches are scenes; `PrismaticBackbone.packed_answer_loss` runs all questions of a scene in one
+    sequence (the same loss as one sequence per question, several times cheaper).
+    """
+
+    def __init__(self, corpus, limit_items: int | None = None):
+        by_scene: dict[int, list[tuple[str, str, str]]] = {}
+        images: dict[int, torch.Tensor] = {}
+        for i, item in enumerate(corpus):
+            if limit_items is not None and i >= limit_items:
+                break
+            sid = int(getattr(item, "scene_id", i))
+            if sid not in images:
+                images[sid] = images_to_tensor(item.images, as_float=False)
+            by_scene.setdefault(sid, []).append((item.question, item.answer, item.qtype))
+        if not by_scene:
+            raise ValueError("empty VQA split")
+        self.scene_ids = sorted(by_scene)
+        self.images = torch.stack([images[s] for s in self.scene_ids])
+        self.qas = [by_scene[s] for s in self.scene_ids]
+
+    def __len__(self) -> int:
+        return len(self.scene_ids)
+
+    @property
+    def num_questions(self) -> int:
+        return sum(len(q) for q in self.qas)
+
+    def __getitem__(self, i: int):
+        return i
+
+    def collate(self, idx: list[int]) -> dict[str, Any]:
+        ix = torch.tensor(idx)
+        return {"images": self.images[ix].float().div(255.0),
+                "questions": [[q for q, _, _ in self.qas[i]] for i in idx],
+                "answers": [[a for _, a, _ in self.qas[i]] for i in idx]}
+
+    def examples(self, limit: int | None = None) -> list[VQAExample]:
+        out = []
+        for i, qas in enumerate(self.qas):
+            img = self.images[i]  # uint8; scoring converts per batch
+            for q, a, t in qas:
+                if limit is not None and len(out) >= limit:
+                    return out
+                out.append(VQAExample(img, q, a, t, group=int(self.scene_ids[i])))
+        return out
+
+
+class VLMPretrainModule(L.LightningModule):
+    def __init__(self, backbone, lr: float = 1e-3, weight_decay: float = 0.01, warmup_steps: int = 100,
+                 max_steps: int = 3000, min_lr_ratio: float = 0.05, loss_weighting: str = "token"):
+        super().__init__()
+        self.loss_weighting = loss_weighting
+        self.backbone = backbone
+        self.lr, self.weight_decay = lr, weight_decay
+        self.warmup_steps, self.max_steps, self.min_lr_ratio = warmup_steps, max_steps, min_lr_ratio
+        self.val_examples: list[VQAExample] = []
+
+    def training_step(self, batch, _idx):
+        loss = self.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"],
+                                                weighting=self.loss_weighting)
+        self.log("train/loss", loss, prog_bar=True, batch_size=sum(len(q) for q in batch["questions"]))
+        return loss
+
+    def validation_step(self, batch, _idx):
+        loss = self.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"])
+        self.log("val/loss", loss, prog_bar=True, batch_size=sum(len(q) for q in batch["questions"]))
+
+    def on_validation_epoch_end(self):
+        if self.val_examples and not self.trainer.sanity_checking:
+            s = score_examples(self.backbone, self.val_examples, split="val", progress=False)
+            self.log("val/accuracy", s.accuracy, prog_bar=True)
+            for t, (a, _) in s.per_type.items():
+                self.log(f"val/acc_{t}", a)
+
+    def configure_optimizers(self):
+        decay, no_decay = [], []
+        for n, p in self.backbone.named_parameters():
+            if p.requires_grad:
+                (no_decay if p.dim() < 2 or "norm" in n or "embed" in n else decay).append(p)
+        opt = torch.optim.AdamW([{"params": decay, "weight_decay": self.weight_decay},
+                                 {"params": no_decay, "weight_decay": 0.0}], lr=self.lr)
+
+        def schedule(step: int) -> float:  # linear warmup, cosine to min_lr_ratio
+            if step < self.warmup_steps:
+                return (step + 1) / self.warmup_steps
+            t = min(1.0, (step - self.warmup_steps) / max(1, self.max_steps - self.warmup_steps))
+            return self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": torch.optim.lr_scheduler.LambdaLR(opt, schedule),
+                                                   "interval": "step"}}
+
+
+def ensure_corpus(pc) -> Path:
+    """The corpus folder; generated with the world's `collect_vqa` when absent and `generate` is set."""
+    path = resolve_path(pc.corpus_dir)
+    if path.exists() and any(path.iterdir()):
+        return path
+    if not pc.get("generate", True):
+        raise FileNotFoundError(f"VQA corpus {path} not found; run `python collect.py kind=vqa out={path}`")
+    from anchoralign.data.vqa import collect_vqa
+
+    print(f"[pretrain_vlm] generating the VQA corpus ({pc.n_scenes} scenes) into {path}")
+    collect_vqa(n_scenes=int(pc.n_scenes), out=path, seed=int(pc.get("corpus_seed", 0)),
+                image_size=int(pc.get("image_size", 64)), heldout_fraction=float(pc.get("heldout_fraction", 0.1)),
+                overwrite=False)
+    return path
+
+
+def _load_split(path: Path, split: str, limit: int | None = None) -> SceneQADataset:
+    return SceneQADataset(open_corpus(path, split), limit_items=limit)
+
+
+def run_pretrain(cfg) -> dict:
+    """Pretrain the tiny VLM; returns {"backbone_dir", "accuracy", "per_type", "wall_time_s", ...}."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    from anchoralign.evaluation.vqa import vqa_results
+    from anchoralign.models.backbones.tiny import build_tiny_vlm, tiny_vlm_asset_dir
+
+    pc = cfg.pretrain
+    t0 = time.perf_counter()
+    if pc.get("num_threads"):
+        torch.set_num_threads(int(pc.num_threads))
+    seed = int(cfg.get("seed", 0))
+    L.seed_everything(seed, workers=True)
+    run = run_dir_from_cfg(cfg)
+    corpus = ensure_corpus(pc)
+    train = _load_split(corpus, pc.train_split, pc.get("max_train_items"))
+    val = _load_split(corpus, pc.eval_split, pc.get("max_eval_items"))
+    print(f"[pretrain_vlm] corpus {corpus}: {train.num_questions} train questions ({len(train)} scenes), "
+          f"{val.num_questions} {pc.eval_split} questions ({len(val)} scenes)")
+
+    if pc.get("init_from"):  # continued pretraining from a backbone folder (e.g. a previous run's export)
+        from anchoralign.models.backbones.prismatic import PrismaticBackbone
+
+        backbone = PrismaticBackbone.from_pretrained(resolve_path(pc.init_from)).train()
+    else:
+        backbone = build_tiny_vlm(seed=seed, num_cameras=int(pc.get("num_cameras", 2)))
+    module = VLMPretrainModule(backbone, lr=float(pc.lr), weight_decay=float(pc.weight_decay),
+                               warmup_steps=int(pc.warmup_steps), max_steps=int(pc.max_steps),
+                               loss_weighting=str(pc.get("loss_weighting", "token")))
+    module.val_examples = val.examples(int(pc.get("val_generate_items", 256)))
+    g = torch.Generator().manual_seed(seed)
+    train_dl = DataLoader(train, batch_size=int(pc.scenes_per_batch), shuffle=True, drop_last=True, generator=g,
+                          collate_fn=train.collate, num_workers=0)
+    val_dl = DataLoader(val, batch_size=int(pc.scenes_per_batch), shuffle=False, collate_fn=val.collate, num_workers=0)
+    trainer = L.Trainer(
+        max_steps=int(pc.max_steps), accelerator=str(pc.get("accelerator", "cpu")), devices=1, logger=TensorBoardLogger(str(run), name="tb", version=""),
+        enable_checkpointing=False, val_check_interval=min(int(pc.val_every), len(train_dl)),
+        check_val_every_n_epoch=None, limit_val_batches=int(pc.get("val_batches", 4)), log_every_n_steps=10,
+        gradient_clip_val=float(pc.get("grad_clip", 1.0)), enable_progress_bar=bool(pc.get("progress", True)),
+        deterministic=False, num_sanity_val_steps=0,
+        max_time={"minutes": float(pc.max_time_min)} if pc.get("max_time_min") else None,
+    )
+    trainer.fit(module, train_dl, val_dl)
+    train_s = time.perf_counter() - t0
+
+    backbone.eval()
+    out_dir = run / "export" / "backbone"
+    backbone.save_pretrained(out_dir)
+    score = score_examples(backbone, val.examples(pc.get("max_eval_questions")), split=pc.eval_split,
+                           batch_size=int(pc.get("eval_batch_size", 128)), progress=bool(pc.get("progress", True)))
+    res = vqa_results(score, checkpoint=str(out_dir), wall_s=time.perf_counter() - t0 - train_s)
+    res.save(run / "eval" / "vqa")
+    print(score.table())
+    metrics = {"task": "pretrain_vlm", "backbone_dir": str(out_dir), "init_from": pc.get("init_from"), "accuracy": score.accuracy,
+               "per_type": {t: a for t, (a, _) in score.per_type.items()}, "eval_questions": score.n,
+               "per_group": {g: a for g, (a, _) in score.per_group.items()},
+               "accuracy_without_caption": res.summary["accuracy_without_caption"],
+               "train_questions": train.num_questions, "train_scenes": len(train), "steps": int(trainer.global_step), "wall_time_s": time.perf_counter() - t0,
+               "train_time_s": train_s, "threads": torch.get_num_threads()}
+    (run / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    if pc.get("install", False):
+        dest = tiny_vlm_asset_dir()
+        if dest.exists():
+            shutil.rmtree(dest)
+        shutil.copytree(out_dir, dest)
+        (dest / "pretrain_metrics.json").write_text(json.dumps(metrics, indent=2))
+        metrics["installed_to"] = str(dest)
+    return metrics

@@ -1,0 +1,66 @@
+"""The shipped tiny VLM: loads from the package assets, has the documented size, answers VQA."""
+
+import json
+
+import pytest
+import torch
+
+from anchoralign.models.backbones.factory import tiny_vlm
+from anchoralign.models.backbones.tiny import load_tiny_vlm, tiny_vlm_asset_dir
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_tiny_vlm().eval()
+
+
+def test_asset_is_self_contained_and_small():
+    d = tiny_vlm_asset_dir()
+    for f in ("config.json", "model.safetensors", "tokenizer/tokenizer.json"):
+        assert (d / f).exists(), f
+    size = sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
+    assert size < 8 * 2**20
+    cfg = json.loads((d / "config.json").read_text())
+    assert cfg["family"] == "prismatic" and cfg["num_cameras"] == 2 and cfg["image_size"] == 64
+
+
+def test_tiny_sizes(shipped):
+    assert shipped.hidden_size == 128 and shipped.num_layers == 4 and shipped.num_vision_tokens == 128
+    llm = shipped.language_model.config
+    assert llm.num_attention_heads == 4 and llm.num_key_value_heads == 2  # GQA
+    assert shipped.vision_backbone.featurizer.config.num_hidden_layers == 2
+    for w in ("forward", "backward", "left", "right", "up", "down", "purple", "seven", "today", "music", "tree", "math"):
+        shipped.token_id(w)
+
+
+def test_shipped_weights_are_pretrained(shipped):
+    """The pretraining record travels with the weights; a fresh model does not answer like the shipped one."""
+    rec = json.loads((tiny_vlm_asset_dir() / "pretrain_metrics.json").read_text())
+    assert rec["steps"] > 0 and 0.0 <= rec["accuracy"] <= 1.0
+    imgs = torch.rand(1, 2, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    # language-only facts of the corpus (qtype "word") need no perception
+    assert shipped.generate(imgs, ["what number comes after three ?"]) == ["four"]
+    assert shipped.generate(imgs, ["what grows in a forest ?"]) == ["tree"]
+
+
+def test_factory_builds_the_default_backbone():
+    bb = tiny_vlm(lora={"enabled": True, "r": 8, "alpha": 16, "dropout": 0.0})
+    trainable = [n for n, p in bb.named_parameters() if p.requires_grad]
+    assert trainable and all("lora_" in n for n in trainable)
+    assert not bb.lm_head.weight.requires_grad
+    with pytest.raises(ValueError, match="unknown lora option"):
+        tiny_vlm(lora={"enabled": True, "rank": 8})
+    with pytest.raises(FileNotFoundError, match="no pretrained tiny VLM"):
+        tiny_vlm(path="/nonexistent/tiny")
+
+
+def test_hydra_backbone_configs_instantiate(conf_dir):
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(conf_dir / "backbone" / "tiny_vlm.yaml")
+    bb = instantiate(cfg)
+    assert bb.lora_settings.r == 8 and bb.lora_settings.alpha == 16
+    for name, r, alpha in (("prismatic_qwen25_0_5b", 64, 128), ("qwen25_vl_3b", 64, 128)):
+        c = OmegaConf.load(conf_dir / "backbone" / f"{name}.yaml")
+        assert c.lora.r == r and c.lora.alpha == alpha and c._target_.startswith("anchoralign.models.backbones.factory.")
