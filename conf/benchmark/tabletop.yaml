@@ -1,0 +1,15 @@
+# The embedded world's standard suite: clean scenes of the training distribution.
+name: tabletop
+description: clean pick-and-place scenes from the demo distribution
+env:
+  _target_: anchoralign.sim.perturbations.tabletop.make_tabletop_env
+  image_size: 64
+  max_steps: 200          # policy steps; the expert needs <= 150
+  split: train
+  n_objects: [3, 4]
+  n_plates: 1
+suites: [pick_place]
+axes:
+  clean: [0]
+episodes_per_cell: 50
+seed: 0

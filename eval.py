@@ -1,0 +1,19 @@
+"""Score a policy under perturbations: `python eval.py ckpt=PATH|expert|random benchmark=NAME`.
+
+Writes <run dir>/eval/<benchmark>/results.{json,md}, episodes.jsonl, videos/ and radar.png, and
+TensorBoard events to <run dir>/tb (conf/eval.yaml; DESIGN.md §4).
+"""
+
+import hydra
+from omegaconf import DictConfig
+
+
+@hydra.main(config_path="conf", config_name="eval", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from anchoralign.evaluation.run import main as run_eval
+
+    run_eval(cfg)
+
+
+if __name__ == "__main__":
+    main()

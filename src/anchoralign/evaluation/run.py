@@ -1,0 +1,82 @@
+"""`eval.py`'s body: resolve the run directory and logger, dispatch, print the table."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from .results import Results
+
+log = logging.getLogger(__name__)
+
+
+def _run_dir(cfg: Any) -> Path:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except Exception:  # called outside a Hydra app (tests, notebooks)
+        return Path(cfg.get("out_dir") or "outputs/eval/manual")
+
+
+def _custom_runner(bench: Any):
+    """A benchmark config may name its own runner (`runner: module.function`), e.g. vqa."""
+    target = bench.get("runner")
+    if target is None and str(bench.get("name", "")) == "vqa":
+        target = "anchoralign.evaluation.vqa.run_vqa_benchmark"
+    if target is None:
+        return None
+    import importlib
+
+    mod, _, fn = str(target).rpartition(".")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def main(cfg: Any) -> Results | Any:
+    from omegaconf import OmegaConf
+
+    bench_cfg = cfg.benchmark
+    runner = _custom_runner(bench_cfg)
+    if runner is not None:  # e.g. benchmark=vqa: VQA retention (evaluation/vqa.py)
+        return runner(cfg)
+    if OmegaConf.is_missing(cfg, "ckpt") or cfg.ckpt in (None, ""):
+        raise ValueError("eval.py needs ckpt=PATH (a Lightning .ckpt or an export folder) or ckpt=expert|random")
+
+    from .benchmarks import load_benchmark
+    from .runner import evaluate
+
+    from .reference_policies import make_factory
+
+    # Every input check before anything heavy is built: axes/levels/episodes, then the checkpoint.
+    bench = load_benchmark(bench_cfg, cfg.get("episodes"))
+    make_factory(str(cfg.ckpt))
+    run_dir = _run_dir(cfg)
+    out_dir = run_dir / "eval" / bench.name
+    writer = None
+    if cfg.get("tensorboard", True):
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir / "tb"))
+    try:
+        res = evaluate(
+            str(cfg.ckpt),
+            bench,
+            episodes=cfg.get("episodes"),
+            workers=int(cfg.get("workers", 1)),
+            out_dir=out_dir,
+            logger=writer,
+            replan_every=cfg.get("replan_every"),
+            videos_per_cell=int(cfg.get("videos_per_cell", 0)),
+            max_steps=cfg.get("max_steps"),
+            seed=cfg.get("seed"),
+            start_method=str(cfg.get("start_method", "spawn")),
+            progress=bool(cfg.get("progress", True)),
+            measure_alignment=bool(cfg.get("alignment", True)),
+        )
+    finally:
+        if writer is not None:
+            writer.close()
+    print(res.to_markdown())
+    print(f"results: {out_dir / 'results.json'}")
+    return res

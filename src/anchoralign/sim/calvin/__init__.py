@@ -1,0 +1,1 @@
+"""calvin adapter (see env.py, protocol.py)."""

@@ -1,0 +1,1 @@
+"""libero adapter (see env.py, protocol.py)."""

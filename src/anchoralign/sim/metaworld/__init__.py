@@ -1,0 +1,1 @@
+"""metaworld adapter (see env.py, protocol.py)."""

@@ -1,0 +1,179 @@
+"""The tabletop world under a perturbation: the env the evaluation runner steps.
+
+Per episode: draw the clean scene exactly as `TabletopEnv.reset(seed)` would, let the axis edit it
+(scene hooks), reset, set the instruction the policy reads, apply model edits (then re-render the
+first frame, since it was drawn before them), and corrupt every third-person frame (step hooks).
+The previous episode's model edits are restored first: the env keeps one compiled model
+(hard_reset=False), so edits would otherwise leak into the next episode.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .base import EpisodeSpec, Perturbation, SimContext, episode_rng
+
+BACKGROUND_GEOMS = (
+    "table_visual", "floor", "wall_rear_visual", "wall_left_visual", "wall_right_visual",
+    "wall_leftcorner_visual", "wall_rightcorner_visual", "wall_front_visual",
+)
+WORKSPACE_PIVOT = (0.0, 0.0, 0.7)  # like LIBERO's: workspace centre, 10 cm below the table top
+
+
+@dataclass
+class TabletopEvalConfig:
+    image_size: int = 64
+    max_steps: int = 200
+    split: str = "train"
+    n_objects: tuple[int, int] = (3, 4)
+    n_plates: int = 1
+    max_objects: int = 14  # room for layout/clutter distractors (4 objects + 10 at clutter L5)
+
+
+class TabletopEvalEnv:
+    """Wraps `anchoralign.sim.tabletop.TabletopEnv`; `base_env` is what the scripted expert drives."""
+
+    def __init__(self, cfg: TabletopEvalConfig | None = None):
+        os.environ.setdefault("MUJOCO_GL", "osmesa")
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+        from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
+
+        self.cfg = cfg = cfg or TabletopEvalConfig()
+        self.base_env = TabletopEnv(
+            TabletopConfig(
+                image_size=cfg.image_size,
+                n_objects=tuple(cfg.n_objects),
+                n_plates=cfg.n_plates,
+                max_steps=cfg.max_steps,
+                split=cfg.split,
+                max_objects=max(cfg.max_objects, int(cfg.n_objects[1])),
+            )
+        )
+        self.max_steps = cfg.max_steps
+        self._small_shadow_map()
+        self._cache: dict[tuple, Perturbation] = {}
+        self._active: Perturbation | None = None
+        self._rng: np.random.Generator | None = None
+        self._t = 0
+        self.instruction = ""
+        self.scene = None
+        self.clean_scene = None
+
+    def _small_shadow_map(self) -> None:
+        """The lighting axis may switch shadows on; with MuJoCo's 4096² default map a CPU frame is
+        ~12x slower. The map size is fixed when the render context is made, so remake it at 512²
+        (no effect on clean frames: the world's light casts no shadow)."""
+        import mujoco
+
+        env = self.base_env
+        env.model.vis.quality.shadowsize = 512
+        old = env._renderer
+        env._renderer = mujoco.Renderer(env.model, old.height, old.width)
+        # Closing the old OSMesa context would free state the new one uses (its frames turn to
+        # garbage); keep it alive, it is a few hundred kB.
+        self._first_renderer = old
+
+    # ---- handles for the model hooks -----------------------------------------------------------
+    def context(self) -> SimContext:
+        env = self.base_env
+        import mujoco
+
+        def upload(tid: int) -> None:
+            r = env._renderer  # mujoco.Renderer: its GL context must be current for the upload
+            r._gl_context.make_current()
+            mujoco.mjr_uploadTexture(env.model, r._mjr_context, tid)
+
+        return SimContext(
+            model=env.model,
+            data=env.data,
+            front_camera=env.camera_names.get("front", "front"),
+            wrist_camera=env.camera_names.get("wrist"),
+            workspace_center=WORKSPACE_PIVOT,
+            table_geoms=BACKGROUND_GEOMS,
+            upload_texture=upload,
+        )
+
+    def perturbation(self, axis: str, level: int, options: dict | None = None, seed: int = 0) -> Perturbation:
+        from . import make_perturbation
+
+        key = (axis, int(level), tuple(sorted((options or {}).items())))
+        if key not in self._cache:
+            self._cache[key] = make_perturbation(axis, level, seed, **(options or {}))
+        return self._cache[key]
+
+    # ---- episode -------------------------------------------------------------------------------
+    def reset_episode(self, spec: EpisodeSpec):
+        from anchoralign.sim.tabletop import sample_scene
+
+        from . import instruction_source
+
+        env = self.base_env
+        if self._active is not None:
+            self._active.restore(self.context())
+            self._active = None
+        p = self.perturbation(spec.axis, spec.level, spec.options, spec.seed)
+        p.begin_episode()
+        self._rng = rng = episode_rng(spec.seed, f"{spec.axis}:{spec.level}", spec.episode)
+        c = env.cfg
+        clean = sample_scene(int(spec.seed), split=c.split, n_objects=c.n_objects, n_plates=c.n_plates)
+        scene = p.apply_scene(clean, rng)
+        if len(scene.objects) > c.max_objects:
+            scene = scene.replace(objects=scene.objects[: c.max_objects])  # never drops the target
+            p.params["truncated_to"] = c.max_objects
+        obs = env.reset(int(spec.seed), scene=scene)
+        text = clean.instruction if instruction_source(p) == "clean" else scene.instruction
+        text = p.apply_instruction(text, rng, scene)
+        env.instruction = self.instruction = obs.instruction = text
+        self._active = p
+        if p.level > 0 and "model" in p.hooks:
+            p.apply_model(self.context(), rng)
+            obs.images = env.render()  # the reset frame predates the edit
+        self.scene, self.clean_scene = scene, clean
+        self._t = 0
+        return self._post(obs)
+
+    def _post(self, obs):
+        p = self._active
+        if p is not None and p.level > 0 and "step" in p.hooks and "front" in obs.images:
+            obs.images["front"] = p.apply_step(obs.images["front"], self._t, self._rng)
+        return obs
+
+    def step(self, action) -> tuple[Any, bool, bool]:
+        obs, success, done, _ = self.base_env.step(action)
+        self._t += 1
+        return self._post(obs), bool(success), bool(done)
+
+    def make_expert(self):
+        """The scripted expert on the underlying env (it reads the true, perturbed scene)."""
+        from anchoralign.sim.tabletop import ScriptedExpert
+
+        return ScriptedExpert(self.base_env)
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return dict(self._active.params) if self._active is not None else {}
+
+    def close(self) -> None:
+        if self._active is not None:
+            try:
+                self._active.restore(self.context())
+            except Exception:  # closing anyway
+                pass
+        self._active = None
+        self.base_env.close()
+        # Close the first render context now, before any new env makes its own: an OSMesa context
+        # freed later (by the garbage collector) would corrupt the frames of contexts made after it.
+        if getattr(self, "_first_renderer", None) is not None:
+            self._first_renderer.close()
+            self._first_renderer = None
+
+
+def make_tabletop_env(**kw: Any) -> TabletopEvalEnv:
+    """Picklable factory target (`conf/benchmark/tabletop*.yaml: env._target_`)."""
+    if "n_objects" in kw:
+        kw["n_objects"] = tuple(kw["n_objects"])
+    return TabletopEvalEnv(TabletopEvalConfig(**kw))

@@ -1,0 +1,252 @@
+"""The rollout runner and results on a tiny fake env (no MuJoCo): chunks, crashes, workers, errors."""
+
+from __future__ import annotations
+
+import json
+import os
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from anchoralign.evaluation.benchmarks import BenchmarkError, BenchmarkSpec, load_benchmark
+from anchoralign.evaluation.reference_policies import CheckpointError, RandomPolicy
+from anchoralign.evaluation.results import EpisodeRecord, Results, build_cells, make_results, summarize
+from anchoralign.evaluation.runner import RolloutConfig, episode_specs, evaluate, run_episode, run_specs
+from anchoralign.sim.perturbations import EpisodeSpec
+
+
+class LineEnv:
+    """Walk along x: success once the summed dx reaches `goal`. Episode 2 of axis 'crash' raises;
+    episode 1 of axis 'die' kills the worker process (only ever run inside a worker)."""
+
+    def __init__(self, goal: float = 3.0, max_steps: int = 20):
+        self.goal, self.max_steps = goal, max_steps
+        self.x, self.t = 0.0, 0
+        self.params = {}
+        self.instruction = "walk"
+
+    def _obs(self):
+        return SimpleNamespace(images={"front": np.full((4, 4, 3), self.t, np.uint8)}, proprio=np.zeros(8),
+                               instruction=self.instruction)
+
+    def reset_episode(self, spec):
+        if spec.axis == "die" and spec.episode == 1:
+            os._exit(3)
+        self.x, self.t, self.spec = 0.0, 0, spec
+        self.params = {"level": spec.level}
+        return self._obs()
+
+    def step(self, a):
+        if self.spec.axis == "crash" and self.spec.episode == 2 and self.t == 3:
+            raise RuntimeError("simulated physics blow-up")
+        self.x += float(a[0])
+        self.t += 1
+        success = self.x >= self.goal
+        return self._obs(), success, self.t >= self.max_steps
+
+    def make_expert(self):
+        return ConstPolicy(1.0, 1)
+
+    def close(self):
+        pass
+
+
+def make_line_env(**kw):
+    return LineEnv(**kw)
+
+
+class ConstPolicy:
+    def __init__(self, dx: float, chunk: int, dim: int = 7):
+        self.dx, self.chunk_size, self.dim, self.queries = dx, chunk, dim, 0
+
+    def reset(self):
+        pass
+
+    def act_chunk(self, obs):
+        self.queries += 1
+        a = np.zeros((self.chunk_size, self.dim))
+        a[:, 0] = self.dx
+        return a
+
+
+def _bench(axes, episodes=4, **kw):
+    return BenchmarkSpec(
+        name="line", env={"_target_": "test_eval_runner.make_line_env", **kw}, suites=["s"],
+        axes=axes, episodes_per_cell=episodes, valid_axes=("clean", "crash", "die", "a", "b"),
+    )
+
+
+def test_open_loop_chunk_and_replan_counts():
+    env = LineEnv(goal=10.0, max_steps=12)
+    spec = EpisodeSpec("s", "clean", 0, 0, 1)
+    p = ConstPolicy(1.0, chunk=8)
+    out = run_episode(env, p, spec, RolloutConfig(replan_every=None))
+    assert out.record.success and out.record.steps == 10 and p.queries == 2  # 8 + 2 of the second chunk
+    p = ConstPolicy(1.0, chunk=8)
+    out = run_episode(env, p, spec, RolloutConfig(replan_every=3))
+    assert out.record.steps == 10 and p.queries == 4  # 3+3+3+1
+    with pytest.raises(ValueError, match="replan_every"):
+        RolloutConfig(replan_every=0)
+
+
+def test_failure_at_horizon_and_params_recorded():
+    env = LineEnv(goal=100.0, max_steps=7)
+    out = run_episode(env, ConstPolicy(1.0, 1), EpisodeSpec("s", "a", 4, 0, 1), RolloutConfig())
+    assert not out.record.success and out.record.steps == 7 and out.record.params == {"level": 4}
+
+
+def test_crashing_episode_is_recorded_and_others_go_on():
+    bench = _bench({"clean": [0], "crash": [1]}, episodes=4, goal=5.0)
+    specs = episode_specs(bench)
+    outs = run_specs(bench, lambda env: ConstPolicy(1.0, 2), specs, RolloutConfig(), workers=1, progress=False)
+    recs = {(o.record.axis, o.record.episode): o.record for o in outs}
+    assert len(recs) == 8
+    bad = recs[("crash", 2)]
+    assert not bad.success and "simulated physics blow-up" in bad.error and bad.steps == 3
+    assert all(r.success for k, r in recs.items() if k != ("crash", 2))
+    res = make_results("line", "const", 4, [o.record for o in outs], [c.key for c in bench.cells])
+    assert res.cell("s", "crash", 1).success_rate == 0.75 and res.cell("s", "crash", 1).errors == 1
+
+
+def _two_workers(start_method):
+    bench = _bench({"clean": [0], "die": [1]}, episodes=3)
+    specs = episode_specs(bench)
+    outs = run_specs(bench, _expert_factory, specs, RolloutConfig(), workers=2, start_method=start_method,
+                     progress=False)
+    recs = {(o.record.axis, o.record.episode): o.record for o in outs}
+    assert len(recs) == 6
+    assert not recs[("die", 1)].success and "worker process died" in recs[("die", 1)].error
+    assert all(recs[("clean", k)].success for k in range(3)) and recs[("die", 0)].success
+
+
+def test_two_workers_and_a_dead_worker_is_survived():
+    _two_workers("fork")  # fork: fast here (no GL in the fake env); the product default is spawn
+
+
+@pytest.mark.slow
+def test_two_workers_spawn():
+    _two_workers("spawn")
+
+
+def _expert_factory(env):
+    return env.make_expert()
+
+
+def test_evaluate_writes_results_and_validates_policy(tmp_path):
+    bench = _bench({"clean": [0], "a": [1, 3]}, episodes=3)
+    res = evaluate("expert", bench, out_dir=tmp_path, progress=False)
+    d = json.loads((tmp_path / "results.json").read_text())
+    assert set(d) >= {"benchmark", "checkpoint", "episodes_per_cell", "cells", "summary"}
+    assert [(c["axis"], c["level"]) for c in d["cells"]] == [("clean", 0), ("a", 1), ("a", 3)]
+    assert set(d["cells"][0]) >= {"suite", "axis", "level", "success_rate", "episodes", "alignment"}
+    assert res.summary["pooled"] == 1.0 and (tmp_path / "results.md").read_text().count("| s |") == 3
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 9
+    assert (tmp_path / "radar.png").stat().st_size > 1000  # one axis: drawn as bars
+    with pytest.raises(CheckpointError, match="expected \\[chunk_size, 7\\]"):
+        evaluate(ConstPolicy(1.0, 2, dim=4), bench, progress=False)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        evaluate("/no/such/model.ckpt", bench, progress=False)
+    bad = ConstPolicy(1.0, 2)
+    bad.action_dim = 14
+    with pytest.raises(CheckpointError, match="14-D"):
+        evaluate(bad, bench, progress=False)
+
+
+def test_benchmark_config_errors():
+    with pytest.raises(BenchmarkError, match="unknown axis 'warp'"):
+        _bench({"warp": [1]})
+    with pytest.raises(BenchmarkError, match="level 6"):
+        _bench({"a": [6]})
+    with pytest.raises(BenchmarkError, match="only level 0"):
+        _bench({"clean": [2]})
+    with pytest.raises(BenchmarkError, match="unknown benchmark 'nope'"):
+        load_benchmark("nope")
+    with pytest.raises(BenchmarkError, match="install"):
+        b = _bench({"clean": [0]})
+        b.requires = ["surely_not_a_module_xyz"]
+        b.install_hint = "pip install xyz"
+        b.check_requirements()
+
+
+def test_shipped_benchmarks_load_with_inherited_env():
+    plus = load_benchmark("tabletop_plus")
+    assert plus.env["_target_"].endswith("make_tabletop_env")
+    assert {a for a in plus.axes} == {"clean", "camera", "robot_init", "language_rewrite", "lighting", "background",
+                                      "sensor_noise", "layout"}
+    assert all(plus.axes[a] == [1, 2, 3, 4, 5] for a in plus.axes if a != "clean")
+    pro = load_benchmark("tabletop_pro", episodes=3)
+    assert pro.episodes_per_cell == 3 and set(pro.axes) == {"clean", "language_rephrase", "object_swap", "position_swap"}
+    # paired design: episode k has the same seed in every cell, different seeds across k
+    specs = episode_specs(pro)
+    seeds = {(s.axis, s.level, s.episode): s.seed for s in specs}
+    assert seeds[("object_swap", 5, 1)] == seeds[("clean", 0, 1)] != seeds[("clean", 0, 2)]
+
+
+def test_summary_pooled_vs_mean_over_cells():
+    recs = [EpisodeRecord("s", "clean", 0, i, i, True, 5) for i in range(4)]
+    recs += [EpisodeRecord("s", "camera", 1, i, i, i < 1, 5) for i in range(4)]  # 0.25
+    recs += [EpisodeRecord("t", "camera", 1, i, i, i < 1, 5) for i in range(2)]  # 0.5
+    recs += [EpisodeRecord("s", "language_rewrite", 2, i, i, True, 5) for i in range(2)]
+    cells = build_cells(recs)
+    s = summarize(cells)
+    assert s["pooled"] == pytest.approx(8 / 12)
+    assert s["mean_over_cells"] == pytest.approx((1 + 0.25 + 0.5 + 1) / 4)
+    assert s["per_axis"]["camera"]["success_rate"] == pytest.approx(2 / 6)
+    assert s["axis_mean"] == pytest.approx((2 / 6 + 1) / 2)
+    assert s["robust_avg"] == pytest.approx(2 / 6)  # language axes left out
+    assert s["drop"]["camera"] == pytest.approx(1 - 2 / 6) and s["retention"]["camera"] == pytest.approx(2 / 6)
+    r = Results.from_dict(Results("b", "c", 4, cells, s).to_dict())
+    assert r.cell("t", "camera", 1).success_rate == 0.5
+
+
+def test_random_policy_is_seeded_and_in_range():
+    p, q = RandomPolicy(seed=3), RandomPolicy(seed=3)
+    p.reset(), q.reset()
+    a, b = p.act_chunk(None), q.act_chunk(None)
+    assert np.array_equal(a, b) and a.shape == (1, 7)
+    assert np.all(np.abs(a[:, :6]) <= 1) and set(np.unique(a[:, 6])) <= {0.0, 1.0}
+
+
+class CrashingExpert:
+    """The tabletop expert, except that episode `bad` emits NaN on its 3rd step (the env raises)."""
+
+    chunk_size = 1
+
+    def __init__(self, env, bad=1):
+        self.expert, self.bad, self.episode, self.t = env.make_expert(), bad, -1, 0
+
+    def reset(self):
+        self.expert.reset()
+        self.episode += 1
+        self.t = 0
+
+    def act_chunk(self, obs):
+        self.t += 1
+        a = self.expert.act_chunk(obs)
+        return np.full_like(a, np.nan) if self.episode == self.bad and self.t == 3 else a
+
+
+@pytest.mark.slow
+def test_real_env_crash_is_recorded_and_the_rebuilt_env_renders_right():
+    from anchoralign.evaluation.benchmarks import load_benchmark
+
+    bench = load_benchmark("tabletop", episodes=3)
+    bench.env = {**bench.env, "max_steps": 150}
+    specs = episode_specs(bench, videos_per_cell=3)
+    made = []
+
+    def factory(env):
+        made.append(env)
+        return CrashingExpert(env, bad=1) if len(made) == 1 else env.make_expert()
+
+    outs = run_specs(bench, factory, specs, RolloutConfig(), workers=1, progress=False)
+    r = [o.record for o in outs]
+    assert [x.success for x in r] == [True, False, True] and "ValueError" in r[1].error and r[1].steps == 2
+    assert len(made) == 2  # a fresh env after the crash
+    fresh = bench.make_env()
+    try:
+        first = fresh.reset_episode(specs[2]).images
+        assert np.array_equal(outs[2].frames[0], np.concatenate([first["front"], first["wrist"]], axis=1))
+    finally:
+        fresh.close()
