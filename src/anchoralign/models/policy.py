@@ -1,0 +1,189 @@
+"""The VLA policy: backbone + appended action queries + proprio projector + action head + align head.
+
+One backbone pass per batch (the action queries appended last, left padding), then:
+- the action head reads a `HeadContext` (per-layer raw and query states, final tokens, proprio);
+- the align head reads h_pre = the final-norm state of the last instruction token (what the
+  frozen LM head reads) through W_proj and the frozen LM head.
+
+Finetuning arms (`finetune`):
+- `lora`: the backbone's own LoRA adapters train (the backbone config sets rank/alpha);
+- `full`: every backbone parameter trains except the LM head (if the LM head is tied to the
+  input embeddings, those stay frozen too, so the LM head really is the pretrained one);
+- `frozen`: nothing in the backbone trains and it runs without a graph (VLA-Adapter [Frozen]).
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import torch
+from torch import nn
+
+from anchoralign.data.schema import ACTION_DIM, PROPRIO_DIM, Batch
+from anchoralign.models.align_head import AlignHead
+from anchoralign.models.backbones.base import BackboneOutput, VLMBackbone
+from anchoralign.models.heads.base import ActionHead, HeadContext, HeadLoss
+
+FINETUNE_MODES = ("lora", "full", "frozen")
+RAW_FEATURES = ("vision", "vision_text")
+
+
+@dataclass
+class PolicyOutput:
+    backbone: BackboneOutput  # per-layer hidden states, masks, embeddings
+    head_context: HeadContext
+    h_pre: torch.Tensor  # [B, d] final-norm state at the last instruction token
+    align_logits: torch.Tensor  # [B, |V|] W_lm · W_proj · h_pre
+    action: HeadLoss | None  # L_action when targets were given
+
+
+def has_lora(module: nn.Module) -> bool:
+    return any("lora_" in n for n, _ in module.named_parameters())
+
+
+class VLAPolicy(nn.Module):
+    def __init__(
+        self,
+        backbone: VLMBackbone,
+        action_head: Callable[..., ActionHead] | ActionHead,
+        num_action_queries: int = 16,
+        finetune: str = "lora",
+        raw_features: str = "vision",
+        proprio_dim: int = PROPRIO_DIM,
+        use_proprio: bool = True,
+    ):
+        super().__init__()
+        if finetune not in FINETUNE_MODES:
+            raise ValueError(f"policy.finetune must be one of {FINETUNE_MODES}, got '{finetune}'")
+        if raw_features not in RAW_FEATURES:
+            raise ValueError(f"policy.raw_features must be one of {RAW_FEATURES}, got '{raw_features}'")
+        if int(num_action_queries) < 1:
+            raise ValueError(f"policy.num_action_queries must be >= 1, got {num_action_queries}")
+        self.backbone = backbone
+        self.finetune, self.raw_features, self.use_proprio = finetune, raw_features, bool(use_proprio)
+        d = int(backbone.hidden_size)
+        self.hidden_size = d
+        self.action_queries = nn.Parameter(torch.randn(int(num_action_queries), d) * 0.02)
+        self.proprio_projector = nn.Sequential(nn.Linear(proprio_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.action_head = action_head if isinstance(action_head, nn.Module) else self._build_head(action_head)
+        if getattr(self.action_head, "action_dim", ACTION_DIM) != ACTION_DIM:
+            raise ValueError(f"action head predicts {self.action_head.action_dim}-D actions; the project's actions are {ACTION_DIM}-D")
+        self.align_head = AlignHead(d)
+        self._set_trainable()
+
+    # --- construction ---------------------------------------------------------------------
+    def _build_head(self, factory: Callable[..., ActionHead]) -> ActionHead:
+        target = getattr(factory, "func", factory)
+        params = inspect.signature(target).parameters
+        kw = {"vlm_dim": self.hidden_size}
+        if "num_layers" in params and "num_layers" not in getattr(factory, "keywords", {}):
+            kw["num_layers"] = int(self.backbone.num_layers)
+        return factory(**kw)
+
+    def _set_trainable(self) -> None:
+        bb = self.backbone
+        lora = has_lora(bb)
+        if self.finetune == "lora" and not lora:
+            raise ValueError("policy.finetune=lora but the backbone has no LoRA adapters: enable LoRA in the "
+                             "backbone config, or use policy.finetune=full|frozen")
+        if self.finetune == "full" and lora:
+            raise ValueError("policy.finetune=full but the backbone carries LoRA adapters: disable LoRA in the backbone config")
+        if self.finetune == "full":
+            for p in bb.parameters():
+                p.requires_grad_(True)
+        elif self.finetune == "frozen":
+            for p in bb.parameters():
+                p.requires_grad_(False)
+        # In every arm the LM head is the frozen pretrained one (L_align reads through it).
+        for p in bb.lm_head.parameters():
+            p.requires_grad_(False)
+
+    @property
+    def chunk_size(self) -> int:
+        return int(self.action_head.chunk_size)
+
+    @property
+    def num_action_queries(self) -> int:
+        return int(self.action_queries.shape[0])
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.finetune == "frozen":
+            self.backbone.eval()
+        return self
+
+    # --- forward --------------------------------------------------------------------------
+    def encode(self, images: torch.Tensor, instructions: Sequence[str], proprio: torch.Tensor) -> tuple[BackboneOutput, HeadContext, torch.Tensor]:
+        B = images.shape[0]
+        queries = self.action_queries.unsqueeze(0).expand(B, -1, -1)
+        if self.finetune == "frozen":
+            with torch.no_grad():
+                out = self.backbone(images, instructions, appended_embeds=queries.detach())
+            # Queries still learn nothing through a frozen backbone: as VLA-Adapter [Frozen],
+            # only the head, proprio projector and align projection train.
+        else:
+            out = self.backbone(images, instructions, appended_embeds=queries)
+        Q = self.num_action_queries
+        if out.num_appended != Q:
+            raise RuntimeError(f"backbone returned {out.num_appended} appended positions, expected {Q}")
+        if self.raw_features == "vision":
+            # Every sample has the same number of vision positions; gather them in order.
+            nv = int(out.vision_mask[0].sum())
+            idx = out.vision_mask.float().argsort(dim=1, descending=True, stable=True)[:, :nv]
+            raw_mask = None
+        else:
+            keep = out.vision_mask | out.text_mask
+            n = int(keep.sum(1).max())
+            idx = keep.float().argsort(dim=1, descending=True, stable=True)[:, :n]
+            raw_mask = torch.gather(keep, 1, idx)
+        gidx = idx.unsqueeze(-1).expand(-1, -1, self.hidden_size)
+        raw = tuple(torch.gather(h, 1, gidx) for h in out.hidden_states)
+        qs = tuple(h[:, -Q:] for h in out.hidden_states)
+        p = self.proprio_projector(proprio.to(out.final_hidden.dtype)).unsqueeze(1)
+        if not self.use_proprio:
+            p = torch.zeros_like(p)
+        ctx = HeadContext(raw_states=raw, raw_mask=raw_mask, query_states=qs, tokens=out.final_hidden,
+                          tokens_mask=out.attention_mask.bool(), proprio=p)
+        h_pre = out.final_hidden[torch.arange(B, device=images.device), out.last_text_index]
+        return out, ctx, h_pre
+
+    def forward(self, batch: Batch) -> PolicyOutput:
+        out, ctx, h_pre = self.encode(batch.images, batch.instructions, batch.proprio)
+        logits = self.align_head(h_pre, self.backbone.lm_head)
+        act = self.action_head.loss(ctx, batch.actions, batch.action_is_pad) if batch.actions is not None else None
+        return PolicyOutput(backbone=out, head_context=ctx, h_pre=h_pre, align_logits=logits, action=act)
+
+    @torch.no_grad()
+    def predict_actions(self, images: torch.Tensor, instructions: Sequence[str], proprio: torch.Tensor) -> torch.Tensor:
+        """[B, K, 7] normalised actions (gripper in [0, 1] as trained)."""
+        _, ctx, _ = self.encode(images, instructions, proprio)
+        return self.action_head.predict(ctx)
+
+    @torch.no_grad()
+    def predict_direction(self, images: torch.Tensor, instructions: Sequence[str], proprio: torch.Tensor) -> torch.Tensor:
+        """[B, |V|] align-head logits: the language reading of the pre-action state."""
+        _, _, h_pre = self.encode(images, instructions, proprio)
+        return self.align_head(h_pre, self.backbone.lm_head)
+
+
+# --- building from a composed config, loading for rollouts --------------------------------------
+
+def build_policy(cfg) -> VLAPolicy:
+    """The policy of a composed run config (`backbone`, `action_head`, `policy` nodes)."""
+    from hydra.utils import instantiate
+
+    backbone = instantiate(cfg.backbone)
+    head = instantiate(cfg.action_head)
+    return VLAPolicy(backbone, head, **dict(cfg.get("policy") or {}))
+
+
+def load_rollout_policy(path, device: str = "cpu", replan_every: int | None = None, **kw):
+    """A `RolloutPolicy` from a Lightning `.ckpt` or an `export/` folder (see models/rollout.py)."""
+    from anchoralign.models.rollout import load_rollout_policy as _load
+
+    return _load(path, device=device, replan_every=replan_every, **kw)

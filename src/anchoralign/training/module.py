@@ -1,0 +1,203 @@
+"""The LightningModule: policy + frozen anchor + composed loss terms.
+
+    L = L_action + λ_anchor · L_anchor + λ_align · L_align           (paper eq. 1)
+
+Every term is logged separately (`train/loss_action`, `train/loss_anchor`, `train/loss_align`,
+`train/loss`) with the align accuracy and the labelled fraction; the same under `val/`. A term
+whose weight is 0 is still *measured* where it is cheap (align: a free read of the logits; it
+shows how aligned a BC policy is) but builds no teacher pass (anchor) and adds nothing to L.
+The checkpoint carries the normalisation stats and the resolved config (`anchoralign` key), so
+a `.ckpt` alone is enough to act in an env.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import lightning as pl
+import torch
+
+from anchoralign.data.normalize import NormStats
+from anchoralign.data.schema import Batch
+from anchoralign.models.policy import VLAPolicy
+from anchoralign.objectives.align import AlignObjective
+from anchoralign.objectives.anchor import ANCHOR_INPUTS, REDUCTIONS, AnchorTeacher, anchor_loss, resolve_layers
+from anchoralign.objectives.labels import check_tau
+
+CKPT_KEY = "anchoralign"
+# Direction labels are computed on the chunk's translation in `label_space`:
+# - raw: the dataset's own action units (OSC deltas in [-1, 1], as LIBERO's), recovered from the
+#   normalised targets with the run's NormStats. Zero motion stays zero, so tau=0.15 filters
+#   stationary chunks. The default: q01/q99 bounds are asymmetric on the embedded data (dx in
+#   [-0.7, 1.0]), where a standing arm normalises to dx = -0.18 and would be labelled "backward"
+#   (measured: 17% of chunks "backward" vs 2% in raw units, ignored share 2% vs 10%).
+# - normalized: the [-1, 1] targets the head regresses (DESIGN.md §4's wording; equal to raw up to
+#   a scale when the bounds are symmetric, as on LIBERO).
+LABEL_SPACES = ("raw", "normalized")
+
+
+@dataclass
+class ObjectiveConfig:
+    lambda_anchor: float = 0.1
+    lambda_align: float = 0.02
+    tau: float = 0.15
+    anchor_layers: Any = "all"  # "all" or a list of decoder-layer indices
+    anchor_reduction: str = "mean"  # see objectives/anchor.py
+    anchor_input: str = "student_embeds"
+    label_space: str = "raw"  # raw | normalized: where the direction labels (and tau) are computed
+    ablation: str = "none"
+
+    def __post_init__(self):
+        for name in ("lambda_anchor", "lambda_align"):
+            v = float(getattr(self, name))
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"objective.{name} must be a finite number >= 0 (got {v}); 0 switches the term off")
+            setattr(self, name, v)
+        self.tau = check_tau(self.tau)
+        if self.anchor_reduction not in REDUCTIONS:
+            raise ValueError(f"objective.anchor_reduction must be one of {REDUCTIONS}, got '{self.anchor_reduction}'")
+        if self.label_space not in LABEL_SPACES:
+            raise ValueError(f"objective.label_space must be one of {LABEL_SPACES}, got '{self.label_space}'")
+        if self.anchor_input not in ANCHOR_INPUTS:
+            raise ValueError(f"objective.anchor_input must be one of {ANCHOR_INPUTS}, got '{self.anchor_input}'")
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 2e-4  # VLA-Adapter: AdamW 2e-4, effectively constant
+    weight_decay: float = 0.01
+    betas: tuple[float, float] = (0.9, 0.999)
+    warmup_steps: int = 0
+    schedule: str = "constant"  # constant | cosine (to min_lr_ratio·lr at max_steps)
+    min_lr_ratio: float = 0.1
+    head_lr_scale: float = 1.0  # lr multiplier for the new modules (head, queries, proprio, W_proj); VLA-Adapter: 1
+    grad_clip: float | None = None  # handled by the Trainer (gradient_clip_val)
+
+    def __post_init__(self):
+        if not self.lr > 0:
+            raise ValueError(f"optim.lr must be > 0, got {self.lr}")
+        if not self.head_lr_scale > 0:
+            raise ValueError(f"optim.head_lr_scale must be > 0, got {self.head_lr_scale}")
+        if self.schedule not in ("constant", "cosine"):
+            raise ValueError(f"optim.schedule must be constant or cosine, got '{self.schedule}'")
+        self.betas = tuple(float(b) for b in self.betas)
+
+
+class AnchorAlignModule(pl.LightningModule):
+    def __init__(self, policy: VLAPolicy, objective: ObjectiveConfig, optim: OptimConfig,
+                 norm_stats: NormStats | None = None, config: dict | None = None, meta: dict | None = None):
+        super().__init__()
+        self.policy = policy
+        self.objective = objective
+        self.optim_cfg = optim
+        self.norm_stats = norm_stats
+        self.run_config = config or {}
+        self.meta = dict(meta or {})  # what a rollout needs to rebuild the inputs: cameras, image size, crop
+        self.anchor_layers = resolve_layers(objective.anchor_layers, int(policy.backbone.num_layers))
+        self.anchor: AnchorTeacher | None = None
+        if objective.lambda_anchor > 0:
+            if policy.finetune == "frozen":
+                raise ValueError("objective.lambda_anchor > 0 with policy.finetune=frozen: a frozen backbone cannot drift, "
+                                 "set objective.lambda_anchor=0 (the frozen_backbone experiment does)")
+            mode = "adapters_disabled" if policy.finetune == "lora" else "frozen_copy"
+            self.anchor = AnchorTeacher(policy.backbone, mode, objective.anchor_input)
+        self.align = AlignObjective(policy.backbone.token_id, ablation=objective.ablation, tau=objective.tau)
+
+    def label_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """The batch's normalised action targets in the label space (see LABEL_SPACES)."""
+        if self.objective.label_space == "normalized":
+            return actions
+        if self.norm_stats is None:
+            raise ValueError("objective.label_space=raw needs the run's NormStats to undo the normalisation; "
+                             "pass norm_stats or set objective.label_space=normalized")
+        return self.norm_stats.unnormalize_action(actions)
+
+    # ------------------------------------------------------------------ losses
+    def compute_losses(self, batch: Batch) -> dict[str, torch.Tensor]:
+        out = self.policy(batch)
+        L_action = out.action.loss
+        terms = {"loss_action": L_action}
+        total = L_action
+        if self.anchor is not None:
+            t = self.anchor.hidden_states(out.backbone, batch.images, batch.instructions)
+            m = out.backbone.vision_mask | out.backbone.text_mask
+            res = anchor_loss(out.backbone.hidden_states, t, m, self.anchor_layers, self.objective.anchor_reduction)
+            terms["loss_anchor"] = res.loss
+            total = total + self.objective.lambda_anchor * res.loss
+        else:
+            terms["loss_anchor"] = torch.zeros((), device=L_action.device)
+        logits = out.align_logits if self.objective.lambda_align > 0 else out.align_logits.detach()
+        al = self.align(logits, self.label_actions(batch.actions), batch.action_is_pad)
+        terms["loss_align"] = al.loss
+        if self.objective.lambda_align > 0:
+            total = total + self.objective.lambda_align * al.loss
+        terms["loss"] = total
+        terms["align_acc"] = al.accuracy
+        terms["align_labelled"] = al.labelled_fraction
+        for k, v in out.action.metrics.items():
+            terms[f"action_{k}"] = v
+        return terms
+
+    def _log_terms(self, terms: dict[str, torch.Tensor], split: str, batch_size: int) -> None:
+        on_step = split == "train"
+        for k, v in terms.items():
+            self.log(f"{split}/{k}", v.detach().float(), on_step=on_step, on_epoch=not on_step,
+                     prog_bar=k in ("loss", "loss_action", "align_acc"), batch_size=batch_size, sync_dist=not on_step)
+
+    def on_fit_start(self) -> None:
+        # A pretrained backbone is loaded in eval mode; training runs in train mode (the frozen arm
+        # keeps its backbone in eval through VLAPolicy.train, the anchor copy through AnchorTeacher.train).
+        self.train()
+
+    def training_step(self, batch: Batch, batch_idx: int):
+        terms = self.compute_losses(batch)
+        self._log_terms(terms, "train", len(batch))
+        return terms["loss"]
+
+    def validation_step(self, batch: Batch, batch_idx: int):
+        terms = self.compute_losses(batch)
+        self._log_terms(terms, "val", len(batch))
+
+    # ------------------------------------------------------------------ optim
+    def configure_optimizers(self):
+        o = self.optim_cfg
+        params = self.policy.trainable_parameters()
+        if not params:
+            raise ValueError("nothing to train: every policy parameter is frozen")
+        bb = {id(p) for p in self.policy.backbone.parameters()}
+        groups = [{"params": [p for p in params if id(p) in bb], "lr": o.lr},
+                  {"params": [p for p in params if id(p) not in bb], "lr": o.lr * o.head_lr_scale}]
+        opt = torch.optim.AdamW([g for g in groups if g["params"]], lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
+        max_steps = int(getattr(self.trainer, "max_steps", -1) or -1) if self._trainer is not None else -1
+        warm = max(0, int(o.warmup_steps))
+
+        def factor(step: int) -> float:
+            if warm and step < warm:
+                return (step + 1) / warm
+            if o.schedule == "cosine" and max_steps > warm:
+                p = min(1.0, (step - warm) / max(1, max_steps - warm))
+                return o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p))
+            return 1.0
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    # ------------------------------------------------------------------ checkpoint payload
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        stats = self.norm_stats
+        if stats is None and self._trainer is not None and getattr(self.trainer, "datamodule", None) is not None:
+            stats = getattr(self.trainer.datamodule, "norm_stats", None)
+        checkpoint[CKPT_KEY] = {
+            "config": self.run_config,
+            "norm_stats": None if stats is None else stats.to_dict(),
+            "chunk_size": self.policy.chunk_size,
+            "action_dim": int(self.policy.action_head.action_dim),
+            "meta": self.meta,
+        }
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        payload = checkpoint.get(CKPT_KEY) or {}
+        if payload.get("norm_stats") and self.norm_stats is None:
+            self.norm_stats = NormStats.from_dict(payload["norm_stats"])

@@ -1,0 +1,114 @@
+"""`train.py`'s one function: validate the composed config, then dispatch on `cfg.task`.
+
+- `task: policy` (default): finetune a VLA policy (training/train_policy.py).
+- `task: pretrain_vlm`: pretrain the tiny VLM (training/pretrain_vlm.py, `+experiment=pretrain_vlm`).
+
+Every check that can fail on the config alone runs here, before any data is collected or
+any model is built, so a typo costs seconds, not a collection.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+log = logging.getLogger(__name__)
+
+TASKS = ("policy", "pretrain_vlm")
+
+
+class ConfigError(ValueError):
+    """The composed config cannot train; the message names the key and what to set."""
+
+
+def _get(cfg: DictConfig, key: str, default: Any = None) -> Any:
+    v = OmegaConf.select(cfg, key, default=default)
+    return v
+
+
+def validate_policy_config(cfg: DictConfig) -> None:
+    from anchoralign.models.heads import HEADS
+    from anchoralign.models.policy import FINETUNE_MODES, RAW_FEATURES
+    from anchoralign.objectives.ablations import ABLATIONS
+    from anchoralign.training.module import ObjectiveConfig, OptimConfig
+
+    for node in ("data", "backbone", "action_head", "objective", "ablation", "trainer"):
+        if _get(cfg, node) is None:
+            raise ConfigError(f"the config has no '{node}' node; compose train.yaml (defaults list) or pass {node}=...")
+    # action head: one of ours (Hydra already refuses an unknown `action_head=NAME`; this catches a bad _target_)
+    target = str(_get(cfg, "action_head._target_", ""))
+    known = {f"{c.__module__}.{c.__name__}" for c in HEADS.values()} | {f"anchoralign.models.heads.{c.__name__}" for c in HEADS.values()}
+    if target not in known:
+        raise ConfigError(f"unknown action head '{target}': use action_head=bridge_attention|flow_matching_dit|oft_mlp")
+    # ablation
+    abl = _get(cfg, "ablation.name")
+    if abl not in ABLATIONS:
+        raise ConfigError(f"unknown ablation '{abl}': use ablation=none|shuffle|scatter")
+    # objective: λ >= 0, τ > 0, reduction and anchor input
+    obj = OmegaConf.to_container(cfg.objective, resolve=True)
+    try:
+        ObjectiveConfig(**obj, ablation=abl)
+    except TypeError as e:
+        raise ConfigError(f"objective: {e}") from e
+    except ValueError as e:
+        raise ConfigError(str(e)) from e
+    try:
+        OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"optim: {e}") from e
+    # chunk size: the head's K must be the data's K
+    k_head, k_data = _get(cfg, "action_head.chunk_size"), _get(cfg, "data.chunk_size")
+    if k_head is None or k_data is None or int(k_head) != int(k_data):
+        raise ConfigError(f"chunk size mismatch: action_head.chunk_size={k_head} but data.chunk_size={k_data}; "
+                          "set both to the same K (the paper uses K=8)")
+    if int(k_head) < 1:
+        raise ConfigError(f"action_head.chunk_size must be >= 1, got {k_head}")
+    # policy arm vs backbone LoRA
+    pol = _get(cfg, "policy") or {}
+    ft = pol.get("finetune", "lora")
+    if ft not in FINETUNE_MODES:
+        raise ConfigError(f"policy.finetune must be one of {FINETUNE_MODES}, got '{ft}'")
+    if pol.get("raw_features", "vision") not in RAW_FEATURES:
+        raise ConfigError(f"policy.raw_features must be one of {RAW_FEATURES}, got '{pol.get('raw_features')}'")
+    lora_on = _get(cfg, "backbone.lora.enabled")
+    if ft == "lora" and lora_on is False:
+        raise ConfigError("policy.finetune=lora but backbone.lora.enabled=false: enable LoRA or use policy.finetune=full|frozen")
+    if ft == "full" and lora_on:
+        raise ConfigError("policy.finetune=full but backbone.lora.enabled=true: set backbone.lora.enabled=false")
+    if ft == "frozen" and float(obj.get("lambda_anchor", 0)) > 0:
+        raise ConfigError("policy.finetune=frozen with objective.lambda_anchor > 0: a frozen backbone cannot drift; "
+                          "set objective.lambda_anchor=0")
+    if ft == "frozen" and float(obj.get("lambda_align", 0)) > 0:
+        log.warning("policy.finetune=frozen: L_align only trains W_proj (the backbone is frozen)")
+    if "oft_mlp" in target and int(pol.get("num_action_queries", 16)) < int(k_head):
+        raise ConfigError(f"action_head=oft_mlp decodes one action per query: policy.num_action_queries "
+                          f"({pol.get('num_action_queries')}) must be >= action_head.chunk_size ({k_head})")
+    # trainer
+    ms = _get(cfg, "trainer.max_steps")
+    if ms is None or int(ms) < 1:
+        raise ConfigError(f"trainer.max_steps must be >= 1 (training counts steps), got {ms}")
+    ev = _get(cfg, "eval") or {}
+    if cfg.get("eval_at_end") and ev.get("replan_every") is not None and not 1 <= int(ev["replan_every"]) <= int(k_head):
+        raise ConfigError(f"eval.replan_every must be in [1, {k_head}] or null, got {ev['replan_every']}")
+
+
+def validate_config(cfg: DictConfig) -> str:
+    task = cfg.get("task", "policy")
+    if task not in TASKS:
+        raise ConfigError(f"unknown task '{task}': use task=policy (default) or +experiment=pretrain_vlm")
+    if task == "policy":
+        validate_policy_config(cfg)
+    return task
+
+
+def main(cfg: DictConfig) -> dict:
+    task = validate_config(cfg)
+    if task == "pretrain_vlm":
+        from anchoralign.training.pretrain_vlm import run_pretrain
+
+        return run_pretrain(cfg)
+    from anchoralign.training.train_policy import run_policy
+
+    return run_policy(cfg)

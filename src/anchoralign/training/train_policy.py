@@ -1,0 +1,184 @@
+"""Finetune a VLA policy: data -> policy -> Lightning fit -> export -> evaluation -> metrics.json.
+
+Run directory (Hydra's output dir): `.hydra/`, `checkpoints/` (`last.ckpt` + periodic),
+`tb/` (TensorBoard), `export/`, `eval/<benchmark>/results.{json,md}`, `metrics.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import lightning as pl
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from anchoralign.models.policy import build_policy
+from anchoralign.training.export import export_policy
+from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
+
+log = logging.getLogger(__name__)
+
+
+def output_dir(cfg: DictConfig) -> Path:
+    d = OmegaConf.select(cfg, "paths.output_dir", default=None)
+    if d is None:
+        try:
+            from hydra.core.hydra_config import HydraConfig
+
+            d = HydraConfig.get().runtime.output_dir
+        except Exception:
+            d = "."
+    return Path(str(d)).resolve()
+
+
+def _instantiate_dict(node: DictConfig | None) -> list:
+    """A dict of named `_target_` nodes (callbacks, loggers) -> instances; null entries are skipped."""
+    out = []
+    if not node:
+        return out
+    for name, sub in node.items():
+        if isinstance(sub, DictConfig) and "_target_" in sub:
+            out.append(instantiate(sub))
+    return out
+
+
+def _meta(datamodule, batch_images: torch.Tensor) -> dict:
+    aug = getattr(datamodule, "augment", None)
+    cams = tuple(getattr(getattr(datamodule, "source", None), "camera_names", ()) or ())
+    return {
+        "cameras": list(cams),
+        "image_size": int(batch_images.shape[-1]),
+        "crop_area": float(aug.crop_area) if aug is not None and getattr(aug, "crop_area", 1.0) < 1 else None,
+    }
+
+
+def _final_scalars(trainer: pl.Trainer) -> dict[str, float]:
+    out = {}
+    for k, v in trainer.callback_metrics.items():
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            continue
+        if math.isfinite(f):
+            out[k] = f
+    return out
+
+
+def run_policy(cfg: DictConfig) -> dict[str, Any]:
+    t_start = time.perf_counter()
+    out_dir = output_dir(cfg)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.get("num_threads"):
+        torch.set_num_threads(int(cfg.num_threads))
+    pl.seed_everything(int(cfg.get("seed", 0)), workers=True)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+
+    # --- data (collected on first use) ---------------------------------------------------
+    t0 = time.perf_counter()
+    datamodule = instantiate(cfg.data)
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    t_data = time.perf_counter() - t0
+    sample = datamodule.train_set[0]
+    K_data = int(sample.actions.shape[0])
+
+    # --- model -----------------------------------------------------------------------------
+    policy = build_policy(cfg)
+    if policy.chunk_size != K_data:
+        raise ValueError(f"the data yields chunks of K={K_data} but the action head predicts K={policy.chunk_size}: "
+                         "set action_head.chunk_size and data.chunk_size to the same value")
+    if sample.images.shape[0] != policy.backbone.num_cameras:
+        raise ValueError(f"the data has {sample.images.shape[0]} cameras, the backbone expects {policy.backbone.num_cameras}")
+    objective = ObjectiveConfig(**OmegaConf.to_container(cfg.objective, resolve=True), ablation=str(cfg.ablation.name))
+    optim = OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
+    meta = {**_meta(datamodule, sample.images), "label_space": objective.label_space}
+    module = AnchorAlignModule(policy, objective, optim, norm_stats=datamodule.norm_stats, config=resolved, meta=meta)
+    n_train = sum(p.numel() for p in policy.trainable_parameters())
+    n_total = sum(p.numel() for p in policy.parameters())
+    log.info("policy: %.2fM parameters, %.2fM trainable (%s); head %s; objective %s",
+             n_total / 1e6, n_train / 1e6, policy.finetune, type(policy.action_head).__name__, objective)
+
+    # --- fit ------------------------------------------------------------------------------
+    callbacks = _instantiate_dict(cfg.get("callbacks"))
+    loggers = _instantiate_dict(cfg.get("logger"))
+    trainer: pl.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    from anchoralign.training.resume import resolve_ckpt_path
+
+    ckpt_path = resolve_ckpt_path(cfg)
+    t0 = time.perf_counter()
+    trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
+    t_train = time.perf_counter() - t0
+    losses = _final_scalars(trainer)
+    # last.ckpt = the final state (ModelCheckpoint writes it only on its periodic saves).
+    ckpt_cbs = [c for c in callbacks if isinstance(c, pl.pytorch.callbacks.ModelCheckpoint) and c.dirpath]
+    if ckpt_cbs:
+        trainer.save_checkpoint(str(Path(ckpt_cbs[0].dirpath) / "last.ckpt"))
+
+    # --- export ---------------------------------------------------------------------------
+    export_dir = export_policy(policy, out_dir / "export", resolved, datamodule.norm_stats, meta)
+
+    metrics: dict[str, Any] = {
+        "task": "policy",
+        "experiment": list(cfg.get("tags") or []),
+        "global_step": int(trainer.global_step),
+        "final": losses,
+        "params": {"total": n_total, "trainable": n_train},
+        "time_s": {"data": round(t_data, 1), "train": round(t_train, 1)},
+        "export_dir": str(export_dir),
+        "checkpoint": str(Path(ckpt_cbs[0].dirpath) / "last.ckpt") if ckpt_cbs else None,
+    }
+
+    # --- evaluation -----------------------------------------------------------------------
+    if cfg.get("eval_at_end", False):
+        t0 = time.perf_counter()
+        metrics["eval"] = evaluate_at_end(cfg, policy, module, export_dir, out_dir, loggers, int(trainer.global_step))
+        metrics["time_s"]["eval"] = round(time.perf_counter() - t0, 1)
+    metrics["time_s"]["total"] = round(time.perf_counter() - t_start, 1)
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
+    log.info("metrics: %s", json.dumps({k: metrics[k] for k in ("final", "time_s")}, default=str))
+    if "eval" in metrics:
+        log.info("evaluation: %s", json.dumps(metrics["eval"], default=str))
+    return metrics
+
+
+def evaluate_at_end(cfg, policy, module, export_dir: Path, out_dir: Path, loggers, step: int) -> dict:
+    from anchoralign.evaluation.runner import evaluate
+    from anchoralign.models.rollout import VLARolloutPolicy
+
+    ev = cfg.eval
+    workers = int(ev.get("workers", 1))
+    replan = ev.get("replan_every")
+    if workers > 1:
+        # Workers load the export themselves (a path pickles; a model need not).
+        from anchoralign.models.rollout import load_rollout_policy as _  # noqa: F401  (fail early if broken)
+
+        target: Any = _ExportFactory(str(export_dir))
+    else:
+        target = VLARolloutPolicy(policy, module.norm_stats, module.meta, name=str(export_dir))
+    tb = loggers[0] if loggers else None
+    policy.eval()
+    res = evaluate(target, ev.benchmark, episodes=ev.get("episodes"), workers=workers,
+                   out_dir=out_dir / "eval" / str(ev.benchmark), logger=tb, replan_every=replan,
+                   videos_per_cell=int(ev.get("videos_per_cell", 0)), seed=ev.get("seed"), max_steps=ev.get("max_steps"),
+                   checkpoint_name=str(export_dir), global_step=step, progress=bool(ev.get("progress", True)))
+    s = res.summary
+    return {"benchmark": str(ev.benchmark), "success_rate": s.get("pooled"), "episodes": s.get("episodes"),
+            "replan_every": replan, "summary": s}
+
+
+class _ExportFactory:
+    """Picklable `factory(env) -> RolloutPolicy` that loads the export in each eval worker."""
+
+    def __init__(self, path: str):
+        self.path = self.name = path
+
+    def __call__(self, env):
+        from anchoralign.models.rollout import load_rollout_policy
+
+        return load_rollout_policy(self.path)
