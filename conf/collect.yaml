@@ -1,7 +1,12 @@
 # python collect.py [kind=demos|vqa] [n_episodes=50] [out=PATH] [seed=0] [overwrite=true]
 # Demos: the scripted expert's successful episodes as a LeRobot v3.0 dataset (+ collect_summary.json).
 # VQA: python collect.py kind=vqa n_scenes=2000 out=PATH  (the tiny VLM's pretraining corpus).
+# Meta-World: python collect.py benchmark=metaworld n_episodes=50 out=PATH
 # Unknown keys are rejected (Hydra struct mode); all input is checked before any simulation.
+defaults:
+  - benchmark: tabletop  # the world to collect in: tabletop (embedded) | metaworld (its scripted experts, demos only)
+  - _self_
+
 kind: demos
 n_episodes: 50        # successful episodes to keep (demos)
 n_scenes: 2000        # scenes to render (vqa)

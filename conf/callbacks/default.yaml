@@ -8,6 +8,9 @@ model_checkpoint:
   save_top_k: -1
   save_last: true
   save_on_train_epoch_end: false
+  save_on_exception: true       # a preempted (SIGTERM) or crashing run saves its current step
+exact_resume:                   # resumed runs see the same batches as an uninterrupted run
+  _target_: anchoralign.training.resume.ExactResume
 throughput:
   _target_: anchoralign.training.callbacks.ThroughputMonitor
   window: 10

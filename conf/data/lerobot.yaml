@@ -24,7 +24,7 @@ batch_size: 32
 num_workers: 2
 val_num_workers: 1
 val_fraction: 0.05
-seed: 0
+seed: ${oc.select:seed,0}  # follows the run's seed (split and shuffling)
 image_size: 64             # resize to the backbone's input size
 norm_stats: compute
 augment:

@@ -34,7 +34,7 @@ batch_size: 32
 num_workers: 2
 val_num_workers: 1
 val_fraction: 0.05         # OpenVLA holds out train[95%:]
-seed: 0
+seed: ${oc.select:seed,0}  # follows the run's seed (split and shuffling)
 image_size: 64             # LIBERO frames are 256 px; resize to the backbone's input size
 norm_stats: compute        # q01/q99 over the whole set (stats_json is LeRobot only)
 augment:

@@ -16,7 +16,7 @@ batch_size: 32
 num_workers: 2             # 2 cores: two persistent workers decode + augment
 val_num_workers: 1
 val_fraction: 0.1          # split by episode, seeded
-seed: 0
+seed: ${oc.select:seed,0}  # follows the run's seed (split and shuffling)
 image_size: null           # null keeps the dataset's (64)
 norm_stats: compute        # compute | stats_json | PATH to a NormStats JSON
 augment:                   # VLA-Adapter's; train split only. `data.augment=null` disables.

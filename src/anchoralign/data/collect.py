@@ -25,7 +25,7 @@ import numpy as np
 SUMMARY_FILE = "collect_summary.json"
 KINDS = ("demos", "vqa")
 # Keys `conf/collect.yaml` defines; anything else (e.g. added with `+key=`) is a typo.
-CONFIG_KEYS = {"kind", "n_episodes", "n_scenes", "out", "seed", "image_size", "overwrite", "max_steps",
+CONFIG_KEYS = {"kind", "benchmark", "n_episodes", "n_scenes", "out", "seed", "image_size", "overwrite", "max_steps",
                "max_tries", "heldout_fraction", "codec", "crf", "progress"}
 EPISODE_SEED_STRIDE = 1_000_003
 
@@ -193,6 +193,27 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
     if unknown:
         raise CollectConfigError(f"unknown collect option(s) {unknown}: valid options are {sorted(CONFIG_KEYS)}")
     kind = cfg.get("kind", "demos")
+    # `benchmark` is the conf/benchmark group node (the world that eval.py scores in), or its name.
+    bench = cfg.get("benchmark") or {"name": "tabletop"}
+    bench = dict(bench) if isinstance(bench, Mapping) else {"name": str(bench)}
+    name = bench.get("name", "tabletop")
+    if name not in ("tabletop", "metaworld"):
+        raise CollectConfigError(f"benchmark={name!r}: demos come from benchmark=tabletop (the embedded world) "
+                                 "or benchmark=metaworld (Meta-World's scripted experts)")
+    if name == "metaworld":
+        if kind != "demos":
+            raise CollectConfigError("benchmark=metaworld collects action demos only: drop kind=vqa")
+        from anchoralign.sim.metaworld.collect import MT10, collect_metaworld_demos
+
+        env = dict(bench.get("env") or {})
+        s = collect_metaworld_demos(n_episodes=cfg.get("n_episodes", 50), out=cfg.get("out"),
+                                    tasks=tuple(bench.get("suites") or MT10), camera=env.get("camera", "corner2"),
+                                    seed=cfg.get("seed", 0), image_size=cfg.get("image_size", 64),
+                                    overwrite=bool(cfg.get("overwrite", False)), max_steps=cfg.get("max_steps", 150),
+                                    max_tries=cfg.get("max_tries"), codec=cfg.get("codec", "av1"),
+                                    crf=cfg.get("crf", 20), progress=bool(cfg.get("progress", True)))
+        print(json.dumps(s, indent=2, default=str))
+        return s
     if kind == "demos":
         s = collect_demos(n_episodes=cfg.get("n_episodes", 50), out=cfg.get("out"), seed=cfg.get("seed", 0),
                           image_size=cfg.get("image_size", 64), overwrite=bool(cfg.get("overwrite", False)),
