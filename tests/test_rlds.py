@@ -361,6 +361,7 @@ def test_data_config_rlds_libero_gives_batches(fx, conf_dir):
 
     cfg = OmegaConf.load(conf_dir / "data" / "rlds_libero.yaml")
     cfg.root = str(fx.builder_dir)
+    cfg.seed = 0  # the run-level seed the data config follows (train.yaml sets it)
     cfg.num_workers, cfg.val_num_workers, cfg.batch_size, cfg.image_size = 0, 0, 4, 16
     cfg.val_fraction = 0.3
     dm = instantiate(cfg)
