@@ -167,6 +167,28 @@ def run_decoder(
     return tuple(outs), res.last_hidden_state
 
 
+def append_embeds(
+    embeds: torch.Tensor, attention_mask: torch.Tensor, vision_mask: torch.Tensor, appended: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Append `appended` [B, Q, d] after a left-padded prefix (the layout contract above).
+
+    Returns (embeds, attention_mask, vision_mask, appended_mask), all extended by Q positions.
+    """
+    b, _, d = embeds.shape
+    q = 0
+    if appended is not None:
+        if appended.dim() != 3 or appended.shape[0] != b or appended.shape[2] != d:
+            raise ValueError(f"appended_embeds must be [B={b}, Q, d={d}]; got {tuple(appended.shape)}")
+        q = appended.shape[1]
+        embeds = torch.cat([embeds, appended.to(embeds.dtype)], dim=1)
+        attention_mask = torch.cat([attention_mask, attention_mask.new_ones(b, q)], dim=1)
+        vision_mask = torch.cat([vision_mask, vision_mask.new_zeros(b, q)], dim=1)
+    appended_mask = torch.zeros_like(vision_mask)
+    if q:
+        appended_mask[:, -q:] = True
+    return embeds, attention_mask, vision_mask, appended_mask
+
+
 def left_pad_positions(attention_mask: torch.Tensor) -> torch.Tensor:
     """Position ids for a LEFT-padded batch: 0 at the first real token, padding clamped to 0."""
     return (attention_mask.long().cumsum(-1) - 1).clamp(min=0)

@@ -33,7 +33,7 @@ from transformers import (
     SiglipVisionModel,
 )
 
-from .base import BackboneOutput, VLMBackbone, left_pad_positions, run_decoder
+from .base import BackboneOutput, VLMBackbone, append_embeds, left_pad_positions, run_decoder
 from .prompting import PromptTemplate
 from .tokenizer import load_tokenizer
 from .weights import load_checked_state_dict, read_safetensors, write_safetensors
@@ -223,17 +223,7 @@ class PrismaticBackbone(VLMBackbone):
         attn = (torch.arange(length, device=dev)[None] >= pads[:, None]).long()
         vision = torch.zeros(b, length, dtype=torch.bool, device=dev)
         vision[rows, vis_pos] = True
-        q = 0
-        if appended is not None:
-            if appended.dim() != 3 or appended.shape[0] != b or appended.shape[2] != d:
-                raise ValueError(f"appended_embeds must be [B={b}, Q, d={d}]; got {tuple(appended.shape)}")
-            q = appended.shape[1]
-            seq = torch.cat([seq, appended.to(seq.dtype)], dim=1)
-            attn = torch.cat([attn, attn.new_ones(b, q)], dim=1)
-            vision = torch.cat([vision, vision.new_zeros(b, q)], dim=1)
-        app = torch.zeros_like(vision)
-        if q:
-            app[:, -q:] = True
+        seq, attn, vision, app = append_embeds(seq, attn, vision, appended)
         text = attn.bool() & ~vision & ~app
         return _Assembled(seq, attn, left_pad_positions(attn), vision, text, app, tok_pos, ids)
 

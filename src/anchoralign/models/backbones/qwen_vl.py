@@ -23,7 +23,7 @@ from torch import nn
 from transformers import AutoTokenizer, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-from .base import BackboneOutput, VLMBackbone, run_decoder
+from .base import BackboneOutput, VLMBackbone, append_embeds, run_decoder
 from .prompting import ACTION_QUESTION
 from .tokenizer import build_word_tokenizer, tiny_vocabulary_words
 
@@ -173,19 +173,10 @@ class QwenVLBackbone(VLMBackbone):
     def forward(self, images, instructions, appended_embeds=None) -> BackboneOutput:
         texts = [self.instruction_template.format(instruction=s.strip().lower().rstrip(".")) for s in instructions]
         _, embeds, attn, pos, image_mask, _ = self._prepare(images, texts)
-        b, t, d = embeds.shape
-        q = 0
+        b, t = embeds.shape[:2]  # the prefix: its last position is the last instruction token
+        embeds, attn, image_mask, appended = append_embeds(embeds, attn, image_mask, appended_embeds)
         if appended_embeds is not None:
-            if appended_embeds.dim() != 3 or appended_embeds.shape[0] != b or appended_embeds.shape[2] != d:
-                raise ValueError(f"appended_embeds must be [B={b}, Q, d={d}]; got {tuple(appended_embeds.shape)}")
-            q = appended_embeds.shape[1]
-            embeds = torch.cat([embeds, appended_embeds.to(embeds.dtype)], dim=1)
-            attn = torch.cat([attn, attn.new_ones(b, q)], dim=1)
-            pos = self._extend_positions(pos, q)
-            image_mask = torch.cat([image_mask, image_mask.new_zeros(b, q)], dim=1)
-        appended = torch.zeros_like(image_mask)
-        if q:
-            appended[:, -q:] = True
+            pos = self._extend_positions(pos, appended_embeds.shape[1])
         layers, final = self._decode(embeds, attn, pos)
         return BackboneOutput(
             hidden_states=layers, final_hidden=final, inputs_embeds=embeds, attention_mask=attn, position_ids=pos,
