@@ -171,7 +171,9 @@ def test_frozen_copy_anchor_on_the_tiny_vlm_is_decoder_only():
     assert teacher.copy.vision_backbone is None and teacher.copy.projector is None
     n_teacher = sum(p.numel() for p in teacher.copy.parameters())
     n_decoder = sum(p.numel() for p in policy.backbone.decoder.parameters())
-    assert n_teacher == n_decoder  # the LLM without LM head (tied) and without vision towers
+    n_embed = policy.backbone.decoder.get_input_embeddings().weight.numel()
+    assert isinstance(teacher.copy.decoder.get_input_embeddings(), torch.nn.Identity)
+    assert n_teacher == n_decoder - n_embed  # the decoder layers alone: no token table, LM head or vision towers
     b = make_batch()
     b.images = torch.rand(4, 2, 3, 64, 64)
     res, t = anchor_value(policy, teacher, b)

@@ -10,6 +10,8 @@ come last (left padding, base.py), the teacher runs on the prefix only.
 - Under full finetuning it is a frozen deep copy made at construction (i.e. of the
   pretrained weights) whose LM head is replaced by `nn.Identity()`.
 - The teacher pass runs under `torch.no_grad()`: it builds no autograd graph.
+- On CUDA it runs in bf16 (autocast) even when the student trains in fp32: a no-grad pass has
+  no gradients to lose precision in; its outputs are cast back to the student's dtype.
 
 Normalisation (documented choice): per layer the squared differences are summed over the
 masked positions and hidden features and divided by (number of masked positions × d),
@@ -28,6 +30,7 @@ Anchor input (`input`):
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from dataclasses import dataclass
 
@@ -60,10 +63,17 @@ VISION_MODULE_NAMES = ("vision_backbone", "projector")
 
 
 def strip_for_anchor(backbone: VLMBackbone) -> None:
-    """In place: drop what the decoder-only anchor never runs (the LM head -> nn.Identity(), the vision towers)."""
+    """In place: drop what the decoder-only anchor never runs (LM head and input embeddings -> nn.Identity(), vision towers)."""
     lm = backbone.lm_head
     if not isinstance(lm, nn.Identity):
         _replace_module(backbone, lm, nn.Identity())
+    # The teacher is fed the student's input embeddings, so it never looks a token up. With tied
+    # embeddings the table IS the LM head's weight (Qwen2.5-0.5B: 151936 x 896 = 136M parameters):
+    # replacing the LM head alone frees nothing while the table stays.
+    dec = getattr(backbone, "decoder", None)
+    emb = dec.get_input_embeddings() if isinstance(dec, nn.Module) and hasattr(dec, "get_input_embeddings") else None
+    if isinstance(emb, nn.Module) and not isinstance(emb, nn.Identity):
+        _replace_module(backbone, emb, nn.Identity())
     drop = getattr(backbone, "drop_vision_for_anchor", None)
     if callable(drop):
         drop()
@@ -108,10 +118,14 @@ class AnchorTeacher(nn.Module):
     @torch.no_grad()
     def hidden_states(self, student: BackboneOutput, images=None, instructions=None) -> tuple[torch.Tensor, ...]:
         P = student.prefix_len
-        if self.copy is not None:
-            return self._run(self.copy, student, P, images, instructions)
-        with self._shared.adapters_disabled():
-            return self._run(self._shared, student, P, images, instructions)
+        with _teacher_precision(student.inputs_embeds):
+            if self.copy is not None:
+                hs = self._run(self.copy, student, P, images, instructions)
+            else:
+                with self._shared.adapters_disabled():
+                    hs = self._run(self._shared, student, P, images, instructions)
+        dtype = student.hidden_states[0].dtype
+        return tuple(h if h.dtype == dtype else h.to(dtype) for h in hs)
 
     def _run(self, net: VLMBackbone, student: BackboneOutput, P: int, images, instructions):
         if self.input == "student_embeds":
@@ -124,6 +138,13 @@ class AnchorTeacher(nn.Module):
         if hs[0].shape[1] != P:
             raise RuntimeError(f"teacher prefix has {hs[0].shape[1]} positions, student {P}: tokenisation differs")
         return hs
+
+
+def _teacher_precision(x: torch.Tensor):
+    """bf16 autocast for the teacher on CUDA unless an autocast is already on (Lightning's bf16-mixed)."""
+    if x.is_cuda and not torch.is_autocast_enabled("cuda") and torch.cuda.is_bf16_supported():
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def anchor_loss(
