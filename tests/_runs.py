@@ -19,8 +19,14 @@ STANDIN = REPO / "tests" / "fixtures" / "standin" / "app.py"
 EXACT_RESUME = "++callbacks.exact_resume._target_=anchoralign.training.resume.ExactResume"
 
 
+# Set in the pytest process by libraries that earlier in-process tests imported or ran (cv2 points
+# LD_LIBRARY_PATH into its wheel, Lightning exports its seed); a CLI subprocess must start clean.
+_LEAKED = ("LD_LIBRARY_PATH", "PL_GLOBAL_SEED", "PL_SEED_WORKERS", "QT_QPA_PLATFORM_PLUGIN_PATH", "QT_QPA_FONTDIR",
+           "PYTEST_CURRENT_TEST")
+
+
 def env() -> dict[str, str]:
-    e = dict(os.environ)
+    e = {k: v for k, v in os.environ.items() if k not in _LEAKED}
     e.update(MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", TOKENIZERS_PARALLELISM="false",
              HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", HYDRA_FULL_ERROR="1")
     return e

@@ -139,7 +139,7 @@ def test_hydra_configs_instantiate(ds, conf_dir, group):
     root, _ = ds
     with initialize_config_dir(config_dir=str(conf_dir / "data"), version_base="1.3"):
         cfg = compose(config_name=group, overrides=[f"root={root}", "num_workers=0", "val_num_workers=0",
-                                                    "image_size=16"])
+                                                    "image_size=16", "seed=0"])  # train.yaml's run seed
     dm = instantiate(cfg)
     assert isinstance(dm, AnchorAlignDataModule)
     dm.prepare_data()  # a dataset is present: nothing to collect
@@ -183,7 +183,7 @@ def test_every_format_gives_the_same_batch_schema(ds, tmp_path, conf_dir, monkey
                            ("rlds", "rlds_libero", rlds_root)):
         with initialize_config_dir(config_dir=str(conf_dir / "data"), version_base="1.3"):
             cfg = compose(config_name=group, overrides=[f"root={r}", "num_workers=0", "val_num_workers=0",
-                                                        "image_size=16", "batch_size=4", "val_fraction=0"])
+                                                        "image_size=16", "batch_size=4", "val_fraction=0", "seed=0"])
         dm = instantiate(cfg)
         dm.setup("fit")
         batches[name] = next(iter(dm.train_dataloader()))
