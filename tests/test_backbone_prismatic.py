@@ -187,4 +187,5 @@ def test_packed_paths_equal_the_one_question_paths():
     budgets = [[3, 5, 7], [4]]
     for s in range(2):
         for k, (a, b) in enumerate(zip(gen_p[s], gen_s[s])):
-            assert a.split() == b.split()[: budgets[s][k]]
+            # the packed path stops at its budget (in tokens); the single path ran 7 tokens
+            assert m._encode([a])[0] == m._encode([b])[0][: budgets[s][k]]

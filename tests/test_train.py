@@ -36,7 +36,7 @@ def small(dataset, out, extra=()):
     return [f"data.root={dataset}", "data.collect=null", "data.batch_size=4", "data.num_workers=0",
             "data.val_num_workers=0", "backbone.pretrained=false", "trainer.max_steps=3", "trainer.log_every_n_steps=1",
             "policy.num_action_queries=8", "eval_at_end=false", f"paths.output_dir={out}", f"paths.root_dir={REPO}",
-            "callbacks.model_checkpoint.every_n_train_steps=2", "num_threads=1", *extra]
+            "callbacks.model_checkpoint.every_n_train_steps=2", "num_threads=1", "callbacks.vqa_retention=null", *extra]
 
 
 def composed(overrides):
@@ -96,6 +96,22 @@ def test_resume_and_eval_at_end(dataset, tmp_path):
     assert ev["episodes"] == 1 and 0.0 <= ev["success_rate"] <= 1.0
     assert (tmp_path / "eval" / "tabletop" / "results.json").is_file()
     assert json.loads((tmp_path / "metrics.json").read_text())["eval"]["benchmark"] == "tabletop"
+
+
+def test_vqa_retention_curve_lands_in_metrics_json(dataset, tmp_path):
+    """The default callbacks score held-out VQA at step 0, every N steps and at the end; a missing
+    corpus is rendered first (generate_scenes), and the curve goes into metrics.json."""
+    corpus = tmp_path / "vqa"
+    keep = ("callbacks.vqa_retention=null", "backbone.pretrained=false")  # the shipped VLM: accuracy > 0 at step 0
+    cfg = composed([a for a in small(dataset, tmp_path) if a not in keep] + [
+        "callbacks.vqa_retention.every_n_steps=2", f"callbacks.vqa_retention.scorer_kwargs.corpus={corpus}",
+        "callbacks.vqa_retention.scorer_kwargs.generate_scenes=20", "callbacks.vqa_retention.scorer_kwargs.max_items=24"])
+    m = run_main(cfg)
+    assert (corpus / "meta.json").is_file()
+    curve = json.loads((tmp_path / "metrics.json").read_text())["vqa_curve"]
+    assert [p["step"] for p in curve] == [0, 2, 3] == [p["step"] for p in m["vqa_curve"]]
+    assert curve[0]["retention"] == 1.0 and all(0.0 <= p["accuracy"] <= 1.0 for p in curve)
+    assert "val/vqa_accuracy" in read_scalars(tmp_path / "tb")
 
 
 @pytest.mark.parametrize("override,match", [

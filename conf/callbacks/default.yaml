@@ -17,3 +17,11 @@ throughput:
 progress_bar:
   _target_: lightning.pytorch.callbacks.TQDMProgressBar
   refresh_rate: 10
+vqa_retention:                  # held-out VQA accuracy of the backbone during finetuning (forgetting)
+  _target_: anchoralign.analysis.vqa_retention.VQARetention
+  every_n_steps: 100
+  scorer_kwargs:
+    corpus: ${oc.select:paths.data_dir,data}/vqa
+    split: heldout
+    max_items: 300              # questions per scoring (a few seconds on a CPU)
+    generate_scenes: 300        # render a small corpus when the folder is missing (~15 s)

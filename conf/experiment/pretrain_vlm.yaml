@@ -20,7 +20,8 @@ pretrain:
   scenes_per_batch: 8          # a batch is 8 scenes x ~19 questions, packed one sequence per scene
   eval_batch_size: 128
   max_eval_questions: null
-  lr: 2.0e-3
+  lr: 3.0e-3
+  vision_lr_scale: 0.1          # the towers train 10x slower than projector + LM (they drift otherwise)
   loss_weighting: question      # per-question mean: a caption weighs as much as a one-word answer
   weight_decay: 0.01
   warmup_steps: 60

@@ -54,10 +54,21 @@ def _resolve(obj: Any, dotted: str) -> Any:
     return obj
 
 
-def default_scorer(corpus: Any = "data/vqa", split: str = "heldout", **kwargs) -> Callable[[Any], Any]:
-    """H4's `score_vqa` on one split; the corpus is opened once (a missing corpus fails here,
-    before the first training step, with the command that builds it)."""
+def default_scorer(corpus: Any = "data/vqa", split: str = "heldout", generate_scenes: int = 0,
+                   **kwargs) -> Callable[[Any], Any]:
+    """`score_vqa` on one split; the corpus is opened once, before the first training step.
+
+    A missing corpus folder fails with the command that builds it, unless `generate_scenes` > 0:
+    then a corpus of that many scenes is rendered into it first (the default run does this, so
+    that `make train` on a fresh machine needs no separate VQA collection)."""
+    from pathlib import Path
+
     mod = importlib.import_module("anchoralign.evaluation.vqa")
+    if isinstance(corpus, (str, Path)) and int(generate_scenes) > 0 and not Path(corpus).exists():
+        from anchoralign.data.vqa import collect_vqa
+
+        log.info("VQA corpus %s is missing: rendering %d scenes for the retention curve", corpus, int(generate_scenes))
+        collect_vqa(n_scenes=int(generate_scenes), out=corpus, progress=False)
     data = mod.open_corpus(corpus, split)
     kwargs.setdefault("progress", False)
     return lambda backbone: mod.score_vqa(backbone, data, split=split, **kwargs)

@@ -108,8 +108,12 @@ class SceneQADataset(Dataset):
 
 class VLMPretrainModule(L.LightningModule):
     def __init__(self, backbone, lr: float = 1e-3, weight_decay: float = 0.01, warmup_steps: int = 100,
-                 max_steps: int = 3000, min_lr_ratio: float = 0.05, loss_weighting: str = "token"):
+                 max_steps: int = 3000, min_lr_ratio: float = 0.05, loss_weighting: str = "token",
+                 vision_lr_scale: float = 1.0):
         super().__init__()
+        if not vision_lr_scale > 0:
+            raise ValueError(f"pretrain.vision_lr_scale must be > 0, got {vision_lr_scale}")
+        self.vision_lr_scale = vision_lr_scale
         self.loss_weighting = loss_weighting
         self.backbone = backbone
         self.lr, self.weight_decay = lr, weight_decay
@@ -134,12 +138,15 @@ class VLMPretrainModule(L.LightningModule):
                 self.log(f"val/acc_{t}", a)
 
     def configure_optimizers(self):
-        decay, no_decay = [], []
+        # groups: (vision tower?, decayed?); the towers train at lr * vision_lr_scale
+        groups: dict[tuple[bool, bool], list] = {}
         for n, p in self.backbone.named_parameters():
             if p.requires_grad:
-                (no_decay if p.dim() < 2 or "norm" in n or "embed" in n else decay).append(p)
-        opt = torch.optim.AdamW([{"params": decay, "weight_decay": self.weight_decay},
-                                 {"params": no_decay, "weight_decay": 0.0}], lr=self.lr)
+                decayed = not (p.dim() < 2 or "norm" in n or "embed" in n)
+                groups.setdefault((n.startswith("vision_backbone."), decayed), []).append(p)
+        opt = torch.optim.AdamW([{"params": ps, "weight_decay": self.weight_decay if dec else 0.0,
+                                  "lr": self.lr * (self.vision_lr_scale if vis else 1.0)}
+                                 for (vis, dec), ps in sorted(groups.items())], lr=self.lr)
 
         def schedule(step: int) -> float:  # linear warmup, cosine to min_lr_ratio
             if step < self.warmup_steps:
@@ -199,7 +206,8 @@ def run_pretrain(cfg) -> dict:
         backbone = build_tiny_vlm(seed=seed, num_cameras=int(pc.get("num_cameras", 2)))
     module = VLMPretrainModule(backbone, lr=float(pc.lr), weight_decay=float(pc.weight_decay),
                                warmup_steps=int(pc.warmup_steps), max_steps=int(pc.max_steps),
-                               loss_weighting=str(pc.get("loss_weighting", "token")))
+                               loss_weighting=str(pc.get("loss_weighting", "token")),
+                               vision_lr_scale=float(pc.get("vision_lr_scale", 1.0)))
     module.val_examples = val.examples(int(pc.get("val_generate_items", 256)))
     g = torch.Generator().manual_seed(seed)
     train_dl = DataLoader(train, batch_size=int(pc.scenes_per_batch), shuffle=True, drop_last=True, generator=g,

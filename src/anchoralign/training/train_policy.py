@@ -134,6 +134,10 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
         "checkpoint": str(Path(ckpt_cbs[0].dirpath) / "last.ckpt") if ckpt_cbs else None,
     }
 
+    for cb in callbacks:  # callbacks that keep a curve (VQARetention) put it into metrics.json
+        if callable(getattr(cb, "metrics", None)):
+            metrics.update(cb.metrics())
+
     # --- evaluation -----------------------------------------------------------------------
     if cfg.get("eval_at_end", False):
         t0 = time.perf_counter()

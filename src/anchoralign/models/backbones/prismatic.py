@@ -58,6 +58,10 @@ class PrismaticConfig:
     num_cameras: int = 2
     image_size: int = 224
     vision_feature_layer: int = -2  # hidden_states index in both towers; -2 = second-to-last block
+    # Apply each tower's final LayerNorm to that block's output (Prismatic: off). Tiny towers trained
+    # from scratch need it: their raw residual stream is dominated by an image-independent part
+    # (position embeddings), which the projector then amplifies, and the LM ends up ignoring images.
+    vision_feature_norm: bool = False
     prompt_style: str = "qwen"
     resize_mode: str = "bicubic"
     camera_names: list[str] = field(default_factory=lambda: ["front", "wrist"])
@@ -102,6 +106,7 @@ class PrismaticVisionBackbone(nn.Module):
         self.featurizer = (Dinov2WithRegistersModel if isinstance(dcfg, Dinov2WithRegistersConfig) else Dinov2Model)(dcfg)
         self.fused_featurizer = SiglipVisionModel(scfg)
         self.feature_layer = config.vision_feature_layer
+        self.feature_norm = config.vision_feature_norm
         self.image_size = config.image_size
         self.resize_mode = config.resize_mode
         self.dino_prefix = 1 + getattr(dcfg, "num_register_tokens", 0)  # CLS + registers are dropped
@@ -125,6 +130,8 @@ class PrismaticVisionBackbone(nn.Module):
         s_in = ((pixels - self.siglip_mean) / self.siglip_std).to(dtype)
         d = self.featurizer(pixel_values=d_in, output_hidden_states=True).hidden_states[self.feature_layer]
         s = self.fused_featurizer(pixel_values=s_in, output_hidden_states=True).hidden_states[self.feature_layer]
+        if self.feature_norm:
+            d, s = self.featurizer.layernorm(d), self.fused_featurizer.post_layernorm(s)
         return torch.cat([d[:, self.dino_prefix :], s], dim=-1)
 
 

@@ -29,6 +29,9 @@ def tiny_config(vocab_size: int, num_cameras: int = 2, image_size: int = 64) -> 
         num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=1024, rms_norm_eps=1e-6,
         tie_word_embeddings=True, rope_parameters={"rope_theta": 10000.0, "rope_type": "default"},
         pad_token_id=0, eos_token_id=0,
+        # Qwen2's 0.02 is sized for d >= 896; at d = 128 it leaves attention uniform and slow to learn
+        # (measured: word questions 94% after 100 pretraining steps with 1/sqrt(d), 12% with 0.02).
+        initializer_range=128 ** -0.5,
     )
     return PrismaticConfig(
         dino={**tower, "num_register_tokens": 0, "layerscale_value": 1.0},
@@ -37,6 +40,7 @@ def tiny_config(vocab_size: int, num_cameras: int = 2, image_size: int = 64) -> 
         num_cameras=num_cameras,
         image_size=image_size,
         vision_feature_layer=-1,
+        vision_feature_norm=True,
         prompt_style="plain",
         resize_mode="bilinear",
         camera_names=["front", "wrist"][:num_cameras] if num_cameras <= 2 else [f"cam{i}" for i in range(num_cameras)],
