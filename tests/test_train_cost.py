@@ -75,6 +75,14 @@ def test_floor_matches_a_hand_computation_on_a_toy_config():
     assert F.floor_ratio(s) > 1
     # L_align's backward: W_proj (dW + dx) and the LM head's input gradient
     assert F.step_flops(s, align_trains=True).bwd - got.bwd == pytest.approx(2 * (2 * B * 8 * 8) + 2 * B * 8 * 10)
+    # anchor_input=teacher_towers: + the forward of the base towers and projector (what BC's step runs forward)
+    from dataclasses import replace
+
+    vis_fwd = sum(v[0] for k, v in F.step_flops(replace(s, finetune="frozen")).parts.items()
+                  if k.startswith(("vision", "projector")))
+    assert vis_fwd > 0
+    assert F.anchor_flops(s, teacher_towers=True).total == pytest.approx(anchor + vis_fwd)
+    assert F.floor_ratio(s, teacher_towers=True) == pytest.approx(1 + (anchor + vis_fwd) / bc)
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +121,8 @@ def test_flop_model_equals_torch_flop_counter_on_the_tiny_policy(tiny_arms):
     teacher = modules["full"].anchor
     out = holder["out"].backbone
     t = _counted(lambda: teacher.hidden_states(out, batch.images, batch.instructions))
-    assert t == pytest.approx(_no_backbone_attention(F.anchor_flops(shape), 0), rel=1e-9)
+    towers = teacher.input == "teacher_towers"  # the default: the teacher runs its own towers + projector
+    assert t == pytest.approx(_no_backbone_attention(F.anchor_flops(shape, teacher_towers=towers), 0), rel=1e-9)
     policy.zero_grad(set_to_none=True)
 
 
@@ -141,12 +150,13 @@ def test_full_finetuning_anchor_owns_a_frozen_copy_without_lm_head():
                                                        "policy.finetune=full"])
     counts = {arm: tc.param_counts(policy, m)["params_anchor"] for arm, m in modules.items()}
     assert counts["bc"] == 0 and counts["align_only"] == 0
-    dec = policy.backbone.decoder
-    layers = sum(p.numel() for n, p in dec.named_parameters() if not n.startswith("embed_tokens"))
-    table = dec.get_input_embeddings().weight.numel()
-    # the decoder alone (no towers, no LM head); the token table too until the anchor drops it
-    # (.helpers/h9_anchor.patch: the teacher is fed embeddings, it never looks a token up)
-    assert counts["anchor_only"] == counts["full"] and counts["full"] in (layers, layers + table)
+    assert counts["anchor_only"] == counts["full"]
+    if modules["full"].anchor.input == "teacher_towers":  # the default: towers, projector, decoder, token table
+        expected = sum(p.numel() for p in policy.backbone.parameters())  # the tied LM head counts once
+        assert counts["full"] == expected
+    else:  # student_embeds: the decoder alone (no towers, no LM head, no token table: it is fed embeddings)
+        dec = policy.backbone.decoder
+        assert counts["full"] == sum(p.numel() for n, p in dec.named_parameters() if not n.startswith("embed_tokens"))
     assert not any(p.requires_grad for p in modules["full"].anchor.parameters())
 
 

@@ -62,8 +62,6 @@ def measure(light: bool, steps: int, image_size: int, renders: int) -> dict:
 
 
 def main(argv=None) -> list[dict]:
-    os.environ.setdefault("MUJOCO_GL", "osmesa")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=150)
     p.add_argument("--image-size", type=int, default=64)

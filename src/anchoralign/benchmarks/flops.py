@@ -20,7 +20,8 @@ FLOP model (what is counted; everything else is left out):
   (projected patches and the trainable action queries), the LM head is frozen (the align head
   reads it detached, so only its input gradient flows, and only when L_align trains).
 - The anchor teacher (`anchor_input=student_embeds`) is one decoder forward over the P
-  vision+text positions, base weights only (adapters disabled), no backward.
+  vision+text positions, base weights only (adapters disabled), no backward; with
+  `anchor_input=teacher_towers` the pretrained towers and projector run forward too.
 
 floor_ratio = 1 + FLOPs(teacher decoder forward over the prefix) / FLOPs(BC training step).
 """
@@ -224,15 +225,23 @@ def step_flops(s: StepShape, align_trains: bool = False) -> Flops:
     return f
 
 
-def anchor_flops(s: StepShape) -> Flops:
-    """The teacher pass: the pretrained decoder (base weights) over the P prefix positions, no backward."""
+def anchor_flops(s: StepShape, teacher_towers: bool = False) -> Flops:
+    """The teacher pass: the pretrained decoder (base weights) over the P prefix positions, no backward;
+    with `teacher_towers` (anchor_input=teacher_towers) also the pretrained towers and projector."""
     f = Flops()
+    if teacher_towers:
+        fz = replace(s, finetune="frozen")  # base weights, no gradient anywhere
+        for t in s.towers:
+            _tower(f, fz, t, "anchor.vision")
+        n_img = s.batch * s.vision_tokens
+        for fin, fout in ((s.vision_dim, 4 * s.vision_dim), (4 * s.vision_dim, s.decoder.hidden), (s.decoder.hidden, s.decoder.hidden)):
+            f.add("anchor.projector", *linear(n_img, fin, fout, "frozen", in_grad=False, out_grad=False))
     _decoder_layers(f, s, s.prefix, "frozen", in_grad=False, out_grad=False, r=0, part="anchor")
     return f
 
 
-def floor_ratio(s: StepShape) -> float:
-    return 1.0 + anchor_flops(s).total / step_flops(s).total
+def floor_ratio(s: StepShape, teacher_towers: bool = False) -> float:
+    return 1.0 + anchor_flops(s, teacher_towers).total / step_flops(s).total
 
 
 # --- from a built policy -------------------------------------------------------------------------

@@ -318,8 +318,9 @@ def measure(opts: dict[str, Any], overrides: list[str], progress: bool = True) -
     with torch.no_grad():
         prefix = int(policy.backbone(batch.images[:1], batch.instructions[:1]).inputs_embeds.shape[1])
     shape = flops.shape_of(policy, B, prefix - policy.backbone.num_vision_tokens)
-    bc_f, anchor_f = flops.step_flops(shape), flops.anchor_flops(shape)
-    floor = flops.floor_ratio(shape)
+    towers = str(cfgs["full"].objective.anchor_input) == "teacher_towers"
+    bc_f, anchor_f = flops.step_flops(shape), flops.anchor_flops(shape, towers)
+    floor = flops.floor_ratio(shape, towers)
     # What the anchor must hold beyond BC at least: the teacher's per-layer outputs over the prefix.
     bb = policy.backbone
     width = next(bb.parameters()).element_size()  # the weights' dtype (fp32 on CPU)
@@ -375,6 +376,7 @@ def measure(opts: dict[str, Any], overrides: list[str], progress: bool = True) -
         "batch_size": B,
         "steps": opts["steps"],
         "floor_ratio": floor,
+        "anchor_input": str(cfgs["full"].objective.anchor_input),
         "arms": arms,
         "warmup": opts["warmup"],
         "device": device if device == "cpu" else torch.cuda.get_device_name(),
@@ -391,10 +393,10 @@ def measure(opts: dict[str, Any], overrides: list[str], progress: bool = True) -
         "cpu_count": os.cpu_count(),
     }
     if backbone == "qwen25_0_5b_shape":
-        result["floor_ratio_real_towers"] = real_tower_floor(shape, cfgs["bc"])
-        result["floor_ratio_24_layers"] = full_depth_floor(shape)
+        result["floor_ratio_real_towers"] = real_tower_floor(shape, cfgs["bc"], towers=towers)
+        result["floor_ratio_24_layers"] = full_depth_floor(shape, towers)
         # VLA-Adapter's own layout: 224 px (256 patches per camera), real towers, 24 layers
-        result["floor_ratio_vla_adapter"] = real_tower_floor(shape, cfgs["bc"], image_size=224)
+        result["floor_ratio_vla_adapter"] = real_tower_floor(shape, cfgs["bc"], image_size=224, towers=towers)
     return result
 
 
@@ -408,13 +410,13 @@ def full_depth(shape):
     return replace(shape, decoder=replace(shape.decoder, layers=L), head=replace(shape.head, blocks=L))
 
 
-def full_depth_floor(shape) -> float:
+def full_depth_floor(shape, towers: bool = False) -> float:
     from anchoralign.benchmarks import flops
 
-    return flops.floor_ratio(full_depth(shape))
+    return flops.floor_ratio(full_depth(shape), towers)
 
 
-def real_tower_floor(shape, cfg, image_size: int | None = None) -> float:
+def real_tower_floor(shape, cfg, image_size: int | None = None, towers: bool = False) -> float:
     """The floor at 24 layers with VLA-Adapter's real DINOv2-L + SigLIP-SO400M towers (analytic only)."""
     from dataclasses import replace
 
@@ -423,7 +425,7 @@ def real_tower_floor(shape, cfg, image_size: int | None = None) -> float:
 
     size = int(image_size or cfg.backbone.image_size)
     pc = prismatic_config(image_size=size, num_cameras=shape.cameras, real_towers=True)
-    return flops.floor_ratio(replace(full_depth(shape), towers=flops.towers_of(pc), image_size=size))
+    return flops.floor_ratio(replace(full_depth(shape), towers=flops.towers_of(pc), image_size=size), towers)
 
 
 # --- report ----------------------------------------------------------------------------------------
@@ -446,7 +448,8 @@ def markdown(res: dict[str, Any]) -> str:
     f = res["flops"]
     lines += [
         "",
-        f"- floor (analytic): **{res['floor_ratio']:.3f}×** = 1 + {f['anchor'] / 1e9:.2f} GFLOP (teacher decoder forward "
+        f"- floor (analytic): **{res['floor_ratio']:.3f}×** = 1 + {f['anchor'] / 1e9:.2f} GFLOP (teacher "
+        f"{'towers + projector + ' if res.get('anchor_input') == 'teacher_towers' else ''}decoder forward "
         f"over {seq['prefix']} vision+text positions) / {f['bc_step'] / 1e9:.2f} GFLOP (BC step: "
         f"{f['bc_fwd'] / 1e9:.2f} fwd + {f['bc_bwd'] / 1e9:.2f} bwd)",
         f"- full vs BC: **{full:.3f}×** (paired {res['arms']['full']['ratio_vs_bc_paired']:.3f}×); / floor = "

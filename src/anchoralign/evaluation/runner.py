@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
-import os
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -134,8 +133,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(bench: BenchmarkSpec, factory: Callable, cfg: RolloutConfig) -> None:
-    os.environ.setdefault("MUJOCO_GL", "osmesa")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     try:
         import torch
 

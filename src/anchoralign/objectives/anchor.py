@@ -1,10 +1,10 @@
 """L_anchor: Vision-Language Anchoring against the frozen pretrained decoder.
 
 Paper: L_anchor = mean over decoder layers u of ||H^S_u[m] − H^A_u[m]||_F², m = vision and
-text positions. The anchor (teacher) is the pretrained decoder alone (no LM head, no vision
-towers: the paper's 0.7 GB footprint), fed the student's input embeddings of the
-vision+text prefix, detached. Because attention is causal and the appended action queries
-come last (left padding, base.py), the teacher runs on the prefix only.
+text positions. The anchor (teacher) is the pretrained backbone without its LM head, run on the
+vision+text prefix (see "Anchor input" below for what feeds its decoder). Because attention is
+causal and the appended action queries come last (left padding, base.py), the teacher runs on
+the prefix only.
 
 - Under LoRA the teacher is the same network with adapters disabled (no weight copy).
 - Under full finetuning it is a frozen deep copy made at construction (i.e. of the
@@ -22,10 +22,13 @@ term on the scale of the action loss. `reduction=sum` gives the per-sample sum o
 (averaged over the batch) for users who want the paper's literal formula.
 
 Anchor input (`input`):
-- `student_embeds` (default, the paper's footprint): the student's prefix input embeddings.
-- `teacher_towers`: the pretrained backbone's own vision towers and projector too (adapters
-  disabled / frozen copy), so drift of LoRA'd vision towers is also anchored; costs a
-  vision pass.
+- `teacher_towers` (the default config): the pretrained backbone's own vision towers and
+  projector too (adapters disabled / frozen copy), so drift of LoRA'd towers is anchored;
+  costs a no-grad vision pass. The paper's anchor "processes the same input batch (images, text)".
+- `student_embeds`: the decoder alone, fed the student's prefix input embeddings. Cheaper, but
+  under LoRA on every linear layer the towers' drift is invisible to it and its gradient reaches
+  them through the student path: measured on the tiny VLM (500 steps), held-out VQA fell from
+  41% to 2% and text-token CKA to 0.15, below a random-init model's 0.36 (BC: 41%, 0.83).
 """
 
 from __future__ import annotations

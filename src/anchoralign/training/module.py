@@ -45,7 +45,7 @@ class ObjectiveConfig:
     tau: float = 0.15
     anchor_layers: Any = "all"  # "all" or a list of decoder-layer indices
     anchor_reduction: str = "mean"  # see objectives/anchor.py
-    anchor_input: str = "student_embeds"
+    anchor_input: str = "teacher_towers"
     label_space: str = "raw"  # raw | normalized: where the direction labels (and tau) are computed
     ablation: str = "none"
 

@@ -12,7 +12,6 @@ Proprio (8): hand position in the project frame, zeros for orientation, gripper 
 
 from __future__ import annotations
 
-import os
 import pickle
 from dataclasses import dataclass, replace
 from typing import Any
@@ -98,8 +97,6 @@ class MetaWorldEvalEnv:
 
     def __init__(self, cfg: MetaWorldEvalConfig | None = None, tasks: tuple[str, ...] = MT10):
         require_metaworld()
-        os.environ.setdefault("MUJOCO_GL", "osmesa")
-        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
         self.cfg = cfg or MetaWorldEvalConfig()
         self.max_steps = int(self.cfg.max_steps)
         if self.max_steps > 500:

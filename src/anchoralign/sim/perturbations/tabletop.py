@@ -9,7 +9,6 @@ The previous episode's model edits are restored first: the env keeps one compile
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,8 +37,6 @@ class TabletopEvalEnv:
     """Wraps `anchoralign.sim.tabletop.TabletopEnv`; `base_env` is what the scripted expert drives."""
 
     def __init__(self, cfg: TabletopEvalConfig | None = None):
-        os.environ.setdefault("MUJOCO_GL", "osmesa")
-        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
         from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
 
         self.cfg = cfg = cfg or TabletopEvalConfig()

@@ -7,16 +7,10 @@ API (stable; other modules code against it):
   ScriptedExpert(env).act(obs) -> action7
 """
 
-import os
-
-# mujoco picks its GL backend when first imported: offscreen CPU rendering unless told otherwise
-os.environ.setdefault("MUJOCO_GL", "osmesa")
-os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-
-from .vocabulary import COLOURS, SHAPES, TRAIN_COLOURS, HELDOUT_COLOURS, TRAIN_SHAPES, HELDOUT_SHAPES, world_words  # noqa: E402
-from .scene import ObjectSpec, SceneSpec, sample_scene  # noqa: E402
-from .env import TabletopConfig, TabletopEnv, Observation  # noqa: E402
-from .expert import ScriptedExpert  # noqa: E402
+from .vocabulary import COLOURS, SHAPES, TRAIN_COLOURS, HELDOUT_COLOURS, TRAIN_SHAPES, HELDOUT_SHAPES, world_words
+from .scene import ObjectSpec, SceneSpec, sample_scene
+from .env import TabletopConfig, TabletopEnv, Observation
+from .expert import ScriptedExpert
 
 __all__ = [
     "COLOURS", "SHAPES", "TRAIN_COLOURS", "HELDOUT_COLOURS", "TRAIN_SHAPES", "HELDOUT_SHAPES", "world_words",
