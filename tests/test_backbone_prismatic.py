@@ -189,3 +189,21 @@ def test_packed_paths_equal_the_one_question_paths():
         for k, (a, b) in enumerate(zip(gen_p[s], gen_s[s])):
             # the packed path stops at its budget (in tokens); the single path ran 7 tokens
             assert m._encode([a])[0] == m._encode([b])[0][: budgets[s][k]]
+
+
+def test_vision_feature_norm_layer_normalises_both_towers(model):
+    from dataclasses import replace
+
+    imgs = _images(2, seed=5).flatten(0, 1)
+    vb = model.vision_backbone
+    assert vb.feature_norm  # the tiny config turns it on
+    with torch.no_grad():
+        f = vb(imgs)  # [M, P, dino ‖ siglip]
+    dd = model.config.dino["hidden_size"]
+    for part in (f[..., :dd], f[..., dd:]):  # LayerNorm at init (weight 1, bias 0): per-token mean 0, std 1
+        assert part.mean(-1).abs().max() < 1e-4
+        assert torch.allclose(part.std(-1, unbiased=False), torch.ones(()), atol=1e-2)
+    raw = PrismaticBackbone(replace(model.config, vision_feature_norm=False), model.tokenizer)
+    raw.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert not torch.allclose(raw.vision_backbone(imgs), f, atol=1e-3)

@@ -58,9 +58,9 @@ class PrismaticConfig:
     num_cameras: int = 2
     image_size: int = 224
     vision_feature_layer: int = -2  # hidden_states index in both towers; -2 = second-to-last block
-    # Apply each tower's final LayerNorm to that block's output (Prismatic: off). Tiny towers trained
-    # from scratch need it: their raw residual stream is dominated by an image-independent part
-    # (position embeddings), which the projector then amplifies, and the LM ends up ignoring images.
+    # Apply each tower's final LayerNorm to that block's output (Prismatic: off). For towers trained
+    # from scratch it pins the feature scale: without it the first tiny VLM's tower outputs grew from
+    # norm ~8 to ~65 in pretraining and its projected patches to ~800 (token embeddings: ~1).
     vision_feature_norm: bool = False
     prompt_style: str = "qwen"
     resize_mode: str = "bicubic"
