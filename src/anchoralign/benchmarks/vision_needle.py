@@ -85,7 +85,7 @@ def run_arm(arm: str, steps: int, spot: int, lr: float, batch: int, seed: int) -
     with torch.no_grad():
         img, y, where = make_batch(256, spot, arm == "solid", g)
         acc = float((head(features(img, y, where)).argmax(-1) == y).float().mean())
-    return {"arm": arm, "accuracy": acc, "final_loss": float(loss), "s": time.perf_counter() - t0}
+    return {"arm": arm, "accuracy": acc, "final_loss": float(loss.detach()), "s": time.perf_counter() - t0}
 
 
 def main(argv=None) -> list[dict]:
