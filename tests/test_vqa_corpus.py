@@ -145,3 +145,14 @@ def test_bad_arguments_fail_before_rendering(tmp_path):
         VQACorpus(tmp_path / "c", "test")
     with pytest.raises(FileNotFoundError, match="collect.py kind=vqa"):
         VQACorpus(tmp_path / "missing")
+
+
+def test_pretraining_refuses_a_corpus_smaller_than_it_asks_for(corpus_dir):
+    from omegaconf import OmegaConf
+
+    from anchoralign.training.pretrain_vlm import ensure_corpus
+
+    out, _ = corpus_dir  # 12 scenes
+    assert ensure_corpus(OmegaConf.create({"corpus_dir": str(out), "n_scenes": 12})) == out
+    with pytest.raises(ValueError, match="holds 12 scenes but pretraining asks for 6000"):
+        ensure_corpus(OmegaConf.create({"corpus_dir": str(out), "n_scenes": 6000}))

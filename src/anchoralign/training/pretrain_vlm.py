@@ -162,6 +162,13 @@ def ensure_corpus(pc) -> Path:
     """The corpus folder; generated with the world's `collect_vqa` when absent and `generate` is set."""
     path = resolve_path(pc.corpus_dir)
     if path.exists() and any(path.iterdir()):
+        meta = path / "meta.json"
+        have = json.loads(meta.read_text()).get("n_scenes") if meta.is_file() else None
+        if have is not None and pc.get("n_scenes") and int(have) < int(pc.n_scenes):
+            # e.g. the small corpus the training run's VQA-retention callback renders when none exists
+            raise ValueError(
+                f"VQA corpus {path} holds {have} scenes but pretraining asks for {pc.n_scenes}: delete it to have "
+                f"{pc.n_scenes} scenes generated, or pass pretrain.corpus_dir=OTHER (or pretrain.n_scenes={have} to use it)")
         return path
     if not pc.get("generate", True):
         raise FileNotFoundError(f"VQA corpus {path} not found; run `python collect.py kind=vqa out={path}`")
