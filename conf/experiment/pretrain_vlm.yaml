@@ -21,7 +21,7 @@ pretrain:
   eval_batch_size: 128
   max_eval_questions: null
   lr: 3.0e-3
-  vision_lr_scale: 0.1          # the towers train 10x slower than projector + LM (they drift otherwise)
+  vision_lr_scale: 0.1          # the towers train at 0.1x the lr of projector + LM
   loss_weighting: question      # per-question mean: a caption weighs as much as a one-word answer
   weight_decay: 0.01
   warmup_steps: 60

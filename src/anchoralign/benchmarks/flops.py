@@ -172,6 +172,13 @@ def _tower(f: Flops, s: StepShape, t: Tower, name: str) -> None:
         f.add(name, *linear(n, t.mlp, t.width, mode, in_grad=True, out_grad=g, r=r))
 
 
+def _projector(f: Flops, s: StepShape, mode: str, grad: bool, r: int, part: str) -> None:
+    """Prismatic's fused-GELU MLP over every vision token: D -> 4D -> d -> d."""
+    n_img = s.batch * s.vision_tokens
+    for fin, fout in ((s.vision_dim, 4 * s.vision_dim), (4 * s.vision_dim, s.decoder.hidden), (s.decoder.hidden, s.decoder.hidden)):
+        f.add(part, *linear(n_img, fin, fout, mode, True, grad, r))
+
+
 def _decoder_layers(f: Flops, s: StepShape, n_tok: int, mode: str, in_grad: bool, out_grad: bool, r: int, part: str) -> None:
     d = s.decoder
     n = s.batch * n_tok
@@ -195,10 +202,7 @@ def step_flops(s: StepShape, align_trains: bool = False) -> Flops:
     for i, t in enumerate(s.towers):
         _tower(f, s, t, f"vision{i}")
     d, B = s.decoder, s.batch
-    n_img = B * s.vision_tokens
-    f.add("projector", *linear(n_img, s.vision_dim, 4 * s.vision_dim, mode, True, grad, r))
-    f.add("projector", *linear(n_img, 4 * s.vision_dim, d.hidden, mode, True, grad, r))
-    f.add("projector", *linear(n_img, d.hidden, d.hidden, mode, True, grad, r))
+    _projector(f, s, mode, grad, r, "projector")
     # The decoder's inputs always need a gradient when it trains (the action queries train).
     _decoder_layers(f, s, s.seq, mode, in_grad=grad, out_grad=grad, r=r, part="decoder")
     # Proprio projector (trains; its input is data).
@@ -233,9 +237,7 @@ def anchor_flops(s: StepShape, teacher_towers: bool = False) -> Flops:
         fz = replace(s, finetune="frozen")  # base weights, no gradient anywhere
         for t in s.towers:
             _tower(f, fz, t, "anchor.vision")
-        n_img = s.batch * s.vision_tokens
-        for fin, fout in ((s.vision_dim, 4 * s.vision_dim), (4 * s.vision_dim, s.decoder.hidden), (s.decoder.hidden, s.decoder.hidden)):
-            f.add("anchor.projector", *linear(n_img, fin, fout, "frozen", in_grad=False, out_grad=False))
+        _projector(f, fz, "frozen", False, 0, "anchor.projector")
     _decoder_layers(f, s, s.prefix, "frozen", in_grad=False, out_grad=False, r=0, part="anchor")
     return f
 

@@ -318,7 +318,8 @@ def measure(opts: dict[str, Any], overrides: list[str], progress: bool = True) -
     with torch.no_grad():
         prefix = int(policy.backbone(batch.images[:1], batch.instructions[:1]).inputs_embeds.shape[1])
     shape = flops.shape_of(policy, B, prefix - policy.backbone.num_vision_tokens)
-    towers = str(cfgs["full"].objective.anchor_input) == "teacher_towers"
+    anchor_input = str(cfgs["full"].objective.anchor_input)
+    towers = anchor_input == "teacher_towers"
     bc_f, anchor_f = flops.step_flops(shape), flops.anchor_flops(shape, towers)
     floor = flops.floor_ratio(shape, towers)
     # What the anchor must hold beyond BC at least: the teacher's per-layer outputs over the prefix.
@@ -376,7 +377,7 @@ def measure(opts: dict[str, Any], overrides: list[str], progress: bool = True) -
         "batch_size": B,
         "steps": opts["steps"],
         "floor_ratio": floor,
-        "anchor_input": str(cfgs["full"].objective.anchor_input),
+        "anchor_input": anchor_input,
         "arms": arms,
         "warmup": opts["warmup"],
         "device": device if device == "cpu" else torch.cuda.get_device_name(),

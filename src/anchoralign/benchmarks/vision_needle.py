@@ -15,8 +15,9 @@ initialised tiny VLM (`build_tiny_vlm`). Arms:
 - `trainable_towers`: everything trains (what pretraining does).
 
 Accuracy on fresh batches after `steps`. This isolates the failure behind the tiny VLM's low VQA
-score: the LM reads a global colour at once, but must learn to attend to a few-pixel object among
-128 patches, which takes hundreds of steps even when that object's patch is linearly decodable.
+score. Measured (200 steps, batch 16): solid, patch_probe and synthetic_patches reach 100%, so
+the colour is in the object's patch and the LM can find one special patch among 128; with the
+towers' real features (frozen or trainable) it stays at chance.
 """
 
 from __future__ import annotations
