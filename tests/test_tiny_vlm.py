@@ -64,3 +64,19 @@ def test_hydra_backbone_configs_instantiate(conf_dir):
     for name, r, alpha in (("prismatic_qwen25_0_5b", 64, 128), ("qwen25_vl_3b", 64, 128)):
         c = OmegaConf.load(conf_dir / "backbone" / f"{name}.yaml")
         assert c.lora.r == r and c.lora.alpha == alpha and c._target_.startswith("anchoralign.models.backbones.factory.")
+
+
+def test_pretraining_scales_the_whole_vision_side_lr():
+    """Towers *and* projector train at lr x vision_lr_scale (at full lr the projector washes the image out)."""
+    from anchoralign.models.backbones.tiny import build_tiny_vlm
+    from anchoralign.training.pretrain_vlm import VLMPretrainModule
+
+    bb = build_tiny_vlm(seed=0)
+    opt = VLMPretrainModule(bb, lr=1e-3, vision_lr_scale=0.1).configure_optimizers()["optimizer"]
+    lr_of = {id(p): g["initial_lr"] for g in opt.param_groups for p in g["params"]}  # before warmup
+    assert len(lr_of) == sum(1 for _ in bb.parameters())
+    for name, p in bb.named_parameters():
+        vision = name.startswith(("vision_backbone.", "projector."))
+        assert lr_of[id(p)] == pytest.approx(1e-4 if vision else 1e-3), name
+    with pytest.raises(ValueError, match="vision_lr_scale must be > 0"):
+        VLMPretrainModule(bb, vision_lr_scale=0.0)

@@ -20,13 +20,13 @@ pretrain:
   scenes_per_batch: 8          # a batch is 8 scenes x ~19 questions, packed one sequence per scene
   eval_batch_size: 128
   max_eval_questions: null
-  lr: 3.0e-3
-  vision_lr_scale: 0.1          # the towers train at 0.1x the lr of projector + LM
+  lr: 1.0e-3                    # at 3e-3 the vision-needle probe stayed at chance (benchmarks/vision_needle.py)
+  vision_lr_scale: 0.1          # towers + projector train at 0.1x the LM's lr (same reason)
   loss_weighting: question      # per-question mean: a caption weighs as much as a one-word answer
   weight_decay: 0.01
   warmup_steps: 60
-  max_steps: 900
-  max_time_min: 28              # safety cap on a shared CPU (the schedule assumes max_steps)
+  max_steps: 2400               # ~24 min on one CPU thread
+  max_time_min: 45              # safety cap on a shared CPU (the schedule assumes max_steps)
   grad_clip: 1.0
   val_every: 300                # steps between validation passes (loss + greedy accuracy)
   val_batches: 4

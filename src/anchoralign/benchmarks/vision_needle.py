@@ -1,6 +1,6 @@
 """Can a from-scratch tiny VLM learn to *look*? A minimal probe of its vision pathway (prints a table).
 
-    python -m anchoralign.benchmarks.vision_needle [--steps 200] [--spot 4] [--arms a,b,...]
+    python -m anchoralign.benchmarks.vision_needle [--steps 400] [--spot 4] [--arms a,b,...]
 
 Task: a grey 64x64 front image with one coloured square (`--spot` pixels, centred in a random
 8x8 patch; the wrist image is blank); 8 colours, so chance is 12.5%. A linear head on the last
@@ -11,13 +11,15 @@ initialised tiny VLM (`build_tiny_vlm`). Arms:
 - `patch_probe`: the head reads the spot's own projected patch (no LM: is the colour in the patch?);
 - `synthetic_patches`: the LM gets ideal patches (one random vector per colour among identical
   background vectors) in place of the towers' output;
-- `frozen_towers`: real towers and projector, the towers frozen at init;
-- `trainable_towers`: everything trains (what pretraining does).
+- `frozen_vision`: real towers and projector, both frozen at init (only the LM and head learn);
+- `frozen_towers`: the towers frozen at init, the projector trains at the full lr;
+- `trainable_towers`: everything trains at the full lr (the old pretraining recipe);
+- `scaled_vision`: everything trains, towers + projector at lr x `--vision-lr-scale` (pretraining's).
 
-Accuracy on fresh batches after `steps`. This isolates the failure behind the tiny VLM's low VQA
-score. Measured (200 steps, batch 16): solid, patch_probe and synthetic_patches reach 100%, so
-the colour is in the object's patch and the LM can find one special patch among 128; with the
-towers' real features (frozen or trainable) it stays at chance.
+Accuracy on fresh batches after `steps`. This isolates the failure behind the first tiny VLM's low
+VQA score: the LM needs a few hundred steps before it attends to the right patch, and a projector
+training at the full lr meanwhile washes the image signal out (its output norm grows ~40x), after
+which the LM stays near chance. See the README's tiny-VLM section for the measured table.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ import torch.nn.functional as F
 
 COLOURS = torch.tensor([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0, 0, 0], [1, 0, 1], [0, 1, 1], [.5, .25, 0]],
                        dtype=torch.float32)
-ARMS = ("solid", "patch_probe", "synthetic_patches", "frozen_towers", "trainable_towers")
+ARMS = ("solid", "patch_probe", "synthetic_patches", "frozen_vision", "frozen_towers", "trainable_towers",
+        "scaled_vision")
 
 
 def make_batch(n: int, spot: int, solid: bool, g: torch.Generator, size: int = 64, patch: int = 8):
@@ -50,7 +53,7 @@ def make_batch(n: int, spot: int, solid: bool, g: torch.Generator, size: int = 6
     return img, y, where
 
 
-def run_arm(arm: str, steps: int, spot: int, lr: float, batch: int, seed: int) -> dict:
+def run_arm(arm: str, steps: int, spot: int, lr: float, batch: int, seed: int, vision_lr_scale: float = 0.1) -> dict:
     from anchoralign.models.backbones.tiny import build_tiny_vlm
 
     m = build_tiny_vlm(seed=seed)
@@ -58,9 +61,15 @@ def run_arm(arm: str, steps: int, spot: int, lr: float, batch: int, seed: int) -
         raise ValueError(f"--spot {spot} is larger than a patch ({m.config.dino['patch_size']} px)")
     d = m.hidden_size
     head = torch.nn.Linear(d, len(COLOURS))
-    if arm == "frozen_towers":
+    if arm in ("frozen_towers", "frozen_vision"):
         m.vision_backbone.requires_grad_(False)
-    opt = torch.optim.AdamW([p for p in [*m.parameters(), *head.parameters()] if p.requires_grad], lr=lr)
+    if arm == "frozen_vision":
+        m.projector.requires_grad_(False)
+    vision = {id(p) for p in [*m.vision_backbone.parameters(), *m.projector.parameters()]}
+    scale = vision_lr_scale if arm == "scaled_vision" else 1.0
+    groups = [[p for p in [*m.parameters(), *head.parameters()] if p.requires_grad and (id(p) in vision) == v]
+              for v in (False, True)]
+    opt = torch.optim.AdamW([{"params": groups[0], "lr": lr}, {"params": groups[1], "lr": lr * scale}], lr=lr)
     g = torch.Generator().manual_seed(seed)
     ideal = torch.randn(len(COLOURS) + 1, d, generator=g) * 0.05  # synthetic_patches: colours..., background
     prompt = m._encode([m.prompt.action_prompt("pick up the mug")])[0]
@@ -91,10 +100,11 @@ def run_arm(arm: str, steps: int, spot: int, lr: float, batch: int, seed: int) -
 
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--spot", type=int, default=4, help="side of the coloured square in pixels (patches are 8)")
-    ap.add_argument("--lr", type=float, default=3e-3)
-    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=1e-3, help="pretraining's lr (at 3e-3 scaled_vision stayed at chance)")
+    ap.add_argument("--vision-lr-scale", type=float, default=0.1, help="scaled_vision: towers + projector lr factor")
+    ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--arms", default=",".join(ARMS))
     a = ap.parse_args(argv)
@@ -103,7 +113,7 @@ def main(argv=None) -> list[dict]:
     if bad:
         ap.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
     torch.set_num_threads(1)
-    rows = [run_arm(arm, a.steps, a.spot, a.lr, a.batch, a.seed) for arm in arms]
+    rows = [run_arm(arm, a.steps, a.spot, a.lr, a.batch, a.seed, a.vision_lr_scale) for arm in arms]
     print(f"### Vision needle: {a.spot}px spot, {a.steps} steps, batch {a.batch}, lr {a.lr} (chance 12.5%)\n")
     print("| arm | accuracy | final loss | seconds |\n|---|---:|---:|---:|")
     for r in rows:

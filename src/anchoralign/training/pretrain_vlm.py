@@ -138,12 +138,14 @@ class VLMPretrainModule(L.LightningModule):
                 self.log(f"val/acc_{t}", a)
 
     def configure_optimizers(self):
-        # groups: (vision tower?, decayed?); the towers train at lr * vision_lr_scale
+        # groups: (vision side?, decayed?); towers + projector train at lr * vision_lr_scale. At full lr
+        # the randomly initialised projector washes the image signal out before the LM has learnt to
+        # attend to it; the LM then stays near chance (benchmarks/vision_needle.py, trainable_towers).
         groups: dict[tuple[bool, bool], list] = {}
         for n, p in self.backbone.named_parameters():
             if p.requires_grad:
                 decayed = not (p.dim() < 2 or "norm" in n or "embed" in n)
-                groups.setdefault((n.startswith("vision_backbone."), decayed), []).append(p)
+                groups.setdefault((n.startswith(("vision_backbone.", "projector.")), decayed), []).append(p)
         opt = torch.optim.AdamW([{"params": ps, "weight_decay": self.weight_decay if dec else 0.0,
                                   "lr": self.lr * (self.vision_lr_scale if vis else 1.0)}
                                  for (vis, dec), ps in sorted(groups.items())], lr=self.lr)
