@@ -33,14 +33,20 @@ def test_tiny_sizes(shipped):
         shipped.token_id(w)
 
 
-def test_shipped_weights_are_pretrained(shipped):
-    """The pretraining record travels with the weights; a fresh model does not answer like the shipped one."""
+def test_shipped_weights_are_pretrained(shipped, tmp_path):
+    """The pretraining record travels with the weights; the shipped model answers the corpus's word facts."""
+    from anchoralign.data.vqa import VQACorpus, collect_vqa
+    from anchoralign.evaluation.vqa import images_to_tensor
+
     rec = json.loads((tiny_vlm_asset_dir() / "pretrain_metrics.json").read_text())
     assert rec["steps"] > 0 and 0.0 <= rec["accuracy"] <= 1.0
-    imgs = torch.rand(1, 2, 3, 64, 64, generator=torch.Generator().manual_seed(0))
-    # language-only facts of the corpus (qtype "word") need no perception
-    assert shipped.generate(imgs, ["what number comes after three ?"]) == ["four"]
-    assert shipped.generate(imgs, ["what grows in a forest ?"]) == ["tree"]
+    # language-only facts (qtype "word") need no perception, but the images are the world's renders:
+    # pure noise is far outside what the model saw and derails its end-of-answer token
+    collect_vqa(2, tmp_path / "vqa", seed=5, heldout_fraction=0.5, progress=False)
+    corpus = VQACorpus(tmp_path / "vqa", "train")
+    imgs = images_to_tensor(corpus[0].images).unsqueeze(0)
+    questions = ["what number comes after three ?", "what grows in a forest ?", "what does a piano play ?"]
+    assert shipped.generate(imgs.expand(3, -1, -1, -1, -1), questions) == ["four", "tree", "music"]
 
 
 def test_factory_builds_the_default_backbone():
