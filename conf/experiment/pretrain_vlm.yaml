@@ -1,7 +1,9 @@
 # @package _global_
 # Pretrain the tiny VLM on the embedded world's VQA/caption corpus:
 #   python train.py +experiment=pretrain_vlm [pretrain.install=true]
-# Reproduces src/anchoralign/assets/tiny_vlm/ (install=true copies <run>/export/backbone there).
+# This is stage 1 of src/anchoralign/assets/tiny_vlm/; its pretrain_metrics.json lists the later stages
+# (this recipe again with pretrain.init_from=<previous run>/export/backbone). install=true copies
+# <run>/export/backbone there.
 task: pretrain_vlm
 seed: 0
 
