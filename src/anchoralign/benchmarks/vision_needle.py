@@ -55,6 +55,7 @@ def make_batch(n: int, spot: int, solid: bool, g: torch.Generator, size: int = 6
 
 def run_arm(arm: str, steps: int, spot: int, lr: float, batch: int, seed: int, vision_lr_scale: float = 0.1) -> dict:
     from anchoralign.models.backbones.tiny import build_tiny_vlm
+    from anchoralign.training.pretrain_vlm import VISION_SIDE
 
     m = build_tiny_vlm(seed=seed)
     if spot > m.config.dino["patch_size"]:
@@ -65,7 +66,7 @@ def run_arm(arm: str, steps: int, spot: int, lr: float, batch: int, seed: int, v
         m.vision_backbone.requires_grad_(False)
     if arm == "frozen_vision":
         m.projector.requires_grad_(False)
-    vision = {id(p) for p in [*m.vision_backbone.parameters(), *m.projector.parameters()]}
+    vision = {id(p) for n, p in m.named_parameters() if n.startswith(VISION_SIDE)}  # pretraining's grouping
     scale = vision_lr_scale if arm == "scaled_vision" else 1.0
     groups = [[p for p in [*m.parameters(), *head.parameters()] if p.requires_grad and (id(p) in vision) == v]
               for v in (False, True)]

@@ -106,6 +106,10 @@ class SceneQADataset(Dataset):
         return out
 
 
+# Parameter-name prefixes of the vision side (towers + projector), which trains at lr * vision_lr_scale.
+VISION_SIDE = ("vision_backbone.", "projector.")
+
+
 class VLMPretrainModule(L.LightningModule):
     def __init__(self, backbone, lr: float = 1e-3, weight_decay: float = 0.01, warmup_steps: int = 100,
                  max_steps: int = 3000, min_lr_ratio: float = 0.05, loss_weighting: str = "token",
@@ -145,7 +149,7 @@ class VLMPretrainModule(L.LightningModule):
         for n, p in self.backbone.named_parameters():
             if p.requires_grad:
                 decayed = not (p.dim() < 2 or "norm" in n or "embed" in n)
-                groups.setdefault((n.startswith(("vision_backbone.", "projector.")), decayed), []).append(p)
+                groups.setdefault((n.startswith(VISION_SIDE), decayed), []).append(p)
         opt = torch.optim.AdamW([{"params": ps, "weight_decay": self.weight_decay if dec else 0.0,
                                   "lr": self.lr * (self.vision_lr_scale if vis else 1.0)}
                                  for (vis, dec), ps in sorted(groups.items())], lr=self.lr)
