@@ -1,4 +1,4 @@
-"""Collect the embedded world's data: `python collect.py [kind=demos|vqa] [n_episodes=50] [out=PATH]`."""
+"""Collect the embedded world's data: `python collect.py [kind=demos|vqa] [n_episodes=100] [out=PATH]`."""
 
 import hydra
 from omegaconf import DictConfig, OmegaConf

@@ -207,3 +207,29 @@ def test_vision_feature_norm_layer_normalises_both_towers(model):
     raw.load_state_dict(model.state_dict())
     with torch.no_grad():
         assert not torch.allclose(raw.vision_backbone(imgs), f, atol=1e-3)
+
+
+def test_patch_merger_concatenates_row_major_blocks():
+    bb = build_tiny_vlm(seed=0, patch_size=4, projector_merge=2)  # 16x16 patches -> 8x8 tokens
+    g = 16
+    feats = torch.arange(g * g, dtype=torch.float32).view(1, g * g, 1)  # feature = patch index
+    merged = bb.merge_patches(feats)
+    assert merged.shape == (1, 64, 4)
+    assert merged[0, 0].tolist() == [0, 1, 16, 17]  # top-left 2x2 block, row-major inside
+    assert merged[0, 1].tolist() == [2, 3, 18, 19]
+    assert merged[0, 8].tolist() == [32, 33, 48, 49]  # second block row
+    assert build_tiny_vlm(seed=0).merge_patches(feats) is feats  # k = 1: Prismatic's projector
+
+
+def test_patch4_merge2_keeps_the_token_count_and_round_trips(tmp_path):
+    bb = build_tiny_vlm(seed=0, patch_size=4, projector_merge=2).eval()
+    assert bb.vision_backbone.num_patches == 256 and bb.num_vision_tokens == build_tiny_vlm(seed=0).num_vision_tokens == 128
+    imgs = _images()
+    out = bb(imgs, ["pick up the red mug", "pick up the blue cube"])
+    assert out.vision_mask.sum(1).tolist() == [128, 128]
+    bb.save_pretrained(tmp_path / "m")
+    again = PrismaticBackbone.from_pretrained(tmp_path / "m").eval()
+    assert again.merge == 2
+    torch.testing.assert_close(again(imgs, ["pick up the red mug", "pick up the blue cube"]).final_hidden, out.final_hidden)
+    with pytest.raises(ValueError, match="projector_merge=3 must be >= 1 and divide the 16x16 patch grid"):
+        build_tiny_vlm(seed=0, patch_size=4, projector_merge=3)

@@ -86,3 +86,39 @@ def test_pretraining_scales_the_whole_vision_side_lr():
         assert lr_of[id(p)] == pytest.approx(1e-4 if vision else 1e-3), name
     with pytest.raises(ValueError, match="vision_lr_scale must be > 0"):
         VLMPretrainModule(bb, vision_lr_scale=0.0)
+
+
+def test_dense_patch_loss_reaches_only_the_vision_side_and_learns(tmp_path):
+    """pretrain.patch_loss_weight: per-patch colour/kind read-outs of the projected patches."""
+    from anchoralign.data.vqa import VQACorpus, collect_vqa
+    from anchoralign.models.backbones.tiny import build_tiny_vlm
+    from anchoralign.training.pretrain_vlm import SceneQADataset, VLMPretrainModule
+
+    collect_vqa(n_scenes=3, out=tmp_path / "c", seed=0, image_size=32, heldout_fraction=0.0, progress=False)
+    ds = SceneQADataset(VQACorpus(tmp_path / "c", "all"), patch_grid=8)
+    batch = ds.collate([0, 1, 2])
+    assert batch["patch_kind"].shape == batch["patch_colour"].shape == (3, 2 * 64)
+    assert 0 < (batch["patch_kind"] > 0).float().mean() < 0.5  # objects, plate, gripper: a minority of patches
+    torch.manual_seed(0)
+    m = VLMPretrainModule(build_tiny_vlm(seed=0), lr=3e-3, patch_loss_weight=1.0)
+    _, terms = m._losses(batch, "question")
+    assert set(terms) == {"colour", "kind"}
+    terms["kind"][0].backward()
+    grads = {n: p.grad for n, p in m.backbone.named_parameters()}
+    assert all(g is None for n, g in grads.items() if n.startswith("language_model."))
+    assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith("vision_backbone."))
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    first = None
+    for _ in range(25):
+        opt.zero_grad()
+        _, terms = m._losses(batch, "question")
+        loss = terms["colour"][0] + terms["kind"][0]
+        first = float(loss) if first is None else first
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.5 * first
+    without = {k: v for k, v in batch.items() if not k.startswith("patch_")}
+    with pytest.raises(ValueError, match="needs a corpus with segmentation"):
+        m._losses(without, "question")
+    with pytest.raises(ValueError, match="patch_loss_weight must be >= 0"):
+        VLMPretrainModule(build_tiny_vlm(seed=0), patch_loss_weight=-1.0)

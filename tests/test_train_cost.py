@@ -167,3 +167,16 @@ def test_bad_arguments_say_what_to_do():
         tc.parse_args(["steps=0"])
     with pytest.raises(SystemExit, match="no backbone config"):
         tc.build_arms("nope", [])
+
+
+def test_flop_model_counts_the_patch_merger():
+    from anchoralign.models.backbones.tiny import build_tiny_vlm
+
+    bb = build_tiny_vlm(seed=0, patch_size=4, projector_merge=2)
+    s = F.StepShape(batch=1, cameras=2, image_size=64, towers=F.towers_of(bb.config), decoder=F.decoder_of(bb.config),
+                    text_tokens=10, queries=4, chunk=8, head=F.BridgeHead(dim=128, heads=4, blocks=4), merge=2)
+    assert s.patches == 256 and s.vision_tokens == bb.num_vision_tokens == 128
+    f = F.Flops()
+    F._projector(f, s, "full", True, 0, "projector")
+    feats = torch.zeros(2, 256, bb.vision_backbone.embed_dim)
+    assert _counted(lambda: bb.projector(bb.merge_patches(feats))) == pytest.approx(f.parts["projector"][0], rel=1e-9)

@@ -156,3 +156,51 @@ def test_pretraining_refuses_a_corpus_smaller_than_it_asks_for(corpus_dir):
     assert ensure_corpus(OmegaConf.create({"corpus_dir": str(out), "n_scenes": 12})) == out
     with pytest.raises(ValueError, match="holds 12 scenes but pretraining asks for 6000"):
         ensure_corpus(OmegaConf.create({"corpus_dir": str(out), "n_scenes": 6000}))
+
+
+def test_segmentation_is_stored_and_labels_each_object(corpus_dir):
+    """Instance labels round-trip, and each object's projected centre lands on its own label."""
+    from anchoralign.sim.tabletop.env import CAMERA_NAMES, SEG_GRIPPER, SEG_PLATE
+
+    out, _ = corpus_dir
+    corpus = VQACorpus(out, "all")
+    assert corpus.has_segmentation and json.loads((out / "meta.json").read_text())["version"] == 2
+    env = TabletopEnv(TabletopConfig(image_size=32, n_objects=(2, 7), max_objects=8))
+    hits = total = 0
+    try:
+        for sid in corpus.scene_ids[:6]:
+            scene = sample_vqa_scene(np.random.default_rng([3, sid]))
+            env.reset(sid, scene=scene)
+            stored = corpus.segmentation(sid)
+            np.testing.assert_array_equal(stored["front"], env.render_segmentation()["front"])
+            seg = stored["front"]
+            assert seg.dtype == np.uint8 and seg.shape == (32, 32) and SEG_PLATE in seg
+            assert set(np.unique(seg).tolist()) <= {0, SEG_PLATE, SEG_GRIPPER} | set(range(1, len(scene.objects) + 1))
+            cam = env.model.camera(CAMERA_NAMES["front"]).id
+            pos, rot = env.data.cam_xpos[cam], env.data.cam_xmat[cam].reshape(3, 3)
+            f = 16 / np.tan(np.radians(env.model.cam_fovy[cam]) / 2)
+            for k in range(len(scene.objects)):
+                pc = rot.T @ (env.object_pos(k) - pos)  # camera frame: looks along -z, y up
+                u, v = int(16 + f * pc[0] / -pc[2]), int(16 - f * pc[1] / -pc[2])
+                if 0 <= u < 32 and 0 <= v < 32:
+                    total += 1
+                    hits += int(seg[v, u] == k + 1)
+    finally:
+        env.close()
+    assert total >= 15 and hits >= 0.8 * total  # the rest: hidden behind another object or the arm
+
+
+def test_a_version_1_corpus_says_how_to_get_segmentation(corpus_dir, tmp_path):
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    out, _ = corpus_dir
+    old = tmp_path / "v1"
+    shutil.copytree(out, old)
+    t = pq.read_table(old / "scenes.parquet")
+    pq.write_table(t.drop(["front_seg", "wrist_seg"]), old / "scenes.parquet")
+    c = VQACorpus(old, "all")
+    assert not c.has_segmentation and len(c) > 0  # still readable for VQA
+    with pytest.raises(ValueError, match="no segmentation columns.*overwrite=true"):
+        c.segmentation(c.scene_ids[0])

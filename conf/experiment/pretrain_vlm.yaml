@@ -19,11 +19,14 @@ pretrain:
   max_train_items: null
   max_eval_items: null
   num_cameras: 2
+  patch_size: 8                 # towers' patch (a fresh model only; init_from keeps its own)
+  projector_merge: 1            # k x k patch merger before the projector; patch 4 + merge 2 keeps 64 tokens/image
   scenes_per_batch: 8          # a batch is 8 scenes x ~19 questions, packed one sequence per scene
   eval_batch_size: 128
   max_eval_questions: null
   lr: 1.0e-3                    # at 3e-3 the vision-needle probe stayed at chance (benchmarks/vision_needle.py)
   vision_lr_scale: 0.1          # towers + projector train at 0.1x the LM's lr (same reason)
+  patch_loss_weight: 0.0        # > 0: dense per-patch colour/kind targets on the projected patches (corpus v2)
   loss_weighting: question      # per-question mean: a caption weighs as much as a one-word answer
   weight_decay: 0.01
   warmup_steps: 60

@@ -80,6 +80,7 @@ class StepShape:
     proprio_dim: int = 8
     action_dim: int = 7
     raw_features: str = "vision"  # the head reads the vision positions
+    merge: int = 1  # projector_merge: k x k patches per LM vision token
 
     @property
     def patches(self) -> int:
@@ -90,7 +91,7 @@ class StepShape:
 
     @property
     def vision_tokens(self) -> int:
-        return self.cameras * self.patches
+        return self.cameras * self.patches // self.merge**2
 
     @property
     def prefix(self) -> int:
@@ -173,9 +174,10 @@ def _tower(f: Flops, s: StepShape, t: Tower, name: str) -> None:
 
 
 def _projector(f: Flops, s: StepShape, mode: str, grad: bool, r: int, part: str) -> None:
-    """Prismatic's fused-GELU MLP over every vision token: D -> 4D -> d -> d."""
+    """Prismatic's fused-GELU MLP over every vision token: D -> 4D -> d -> d (D = k^2 fused widths)."""
     n_img = s.batch * s.vision_tokens
-    for fin, fout in ((s.vision_dim, 4 * s.vision_dim), (4 * s.vision_dim, s.decoder.hidden), (s.decoder.hidden, s.decoder.hidden)):
+    dv = s.vision_dim * s.merge**2
+    for fin, fout in ((dv, 4 * dv), (4 * dv, s.decoder.hidden), (s.decoder.hidden, s.decoder.hidden)):
         f.add(part, *linear(n_img, fin, fout, mode, True, grad, r))
 
 
@@ -290,7 +292,7 @@ def shape_of(policy, batch: int, text_tokens: int) -> StepShape:
         text_tokens=text_tokens, queries=policy.num_action_queries, chunk=head.chunk_size,
         head=BridgeHead(dim=blk.h * blk.hd, heads=blk.h, blocks=len(head.blocks)),
         finetune=policy.finetune, lora_rank=r, proprio_dim=policy.proprio_projector[0].in_features,
-        action_dim=head.action_dim, raw_features=policy.raw_features,
+        action_dim=head.action_dim, raw_features=policy.raw_features, merge=int(getattr(pc, "projector_merge", 1)),
     )
 
 

@@ -1,6 +1,6 @@
 """`python collect.py`: scripted tabletop demos as a LeRobot v3.0 dataset, or the VQA corpus.
 
-    python collect.py n_episodes=50 out=PATH seed=0 overwrite=false      # kind=demos (default)
+    python collect.py n_episodes=100 out=PATH seed=0 overwrite=false     # kind=demos (default)
     python collect.py kind=vqa n_scenes=2000 out=PATH
 
 Demos: the scripted expert runs in `TabletopEnv` (split=train) with episode seeds
@@ -92,7 +92,7 @@ def _positive_int(name: str, v: Any) -> int:
     return int(v)
 
 
-def collect_demos(n_episodes: int = 50, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
+def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
                   overwrite: bool = False, max_steps: int = 150, max_tries: int | None = None,
                   codec: str = "av1", crf: int = 20, progress: bool = True) -> CollectSummary:
     """Run the scripted expert and write its successful episodes as a LeRobot v3.0 dataset."""
@@ -215,7 +215,7 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
         print(json.dumps(s, indent=2, default=str))
         return s
     if kind == "demos":
-        s = collect_demos(n_episodes=cfg.get("n_episodes", 50), out=cfg.get("out"), seed=cfg.get("seed", 0),
+        s = collect_demos(n_episodes=cfg.get("n_episodes", 100), out=cfg.get("out"), seed=cfg.get("seed", 0),
                           image_size=cfg.get("image_size", 64), overwrite=bool(cfg.get("overwrite", False)),
                           max_steps=cfg.get("max_steps", 150), max_tries=cfg.get("max_tries"),
                           codec=cfg.get("codec", "av1"), crf=cfg.get("crf", 20),

@@ -1,11 +1,13 @@
 """The VQA/caption corpus of the embedded world: file format, writer, reader.
 
 On disk (a folder):
-  meta.json       {"format": "anchoralign-vqa", "version": 1, "image_size", "cameras", "seed",
+  meta.json       {"format": "anchoralign-vqa", "version": 2, "image_size", "cameras", "seed",
                    "heldout_fraction", "n_scenes", "n_items", "splits": {split: {"scenes", "items"}},
                    "qtypes": {qtype: items}, "answers": {qtype: {answer: items}}, "words": [...]}
   scenes.parquet  one row per rendered scene: scene_id int32, split string, front binary (PNG),
-                  wrist binary (PNG), scene string (SceneSpec.to_dict() as JSON)
+                  wrist binary (PNG), front_seg / wrist_seg binary (grayscale PNG of per-pixel instance
+                  labels, `sim.tabletop.env` SEG_* convention; version >= 2), scene string
+                  (SceneSpec.to_dict() as JSON)
   qa.parquet      one row per question: scene_id int32, split string, question string,
                   answer string, qtype string
 Images are stored once per scene (every question of a scene shares them), uint8 RGB, upright.
@@ -28,8 +30,9 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "anchoralign-vqa"
-VERSION = 1
+VERSION = 2  # 2: per-pixel instance labels (front_seg, wrist_seg)
 CAMERAS = ("front", "wrist")
+SEG_COLUMNS = tuple(f"{c}_seg" for c in CAMERAS)
 SPLITS = ("train", "heldout")
 META_FILE, SCENES_FILE, QA_FILE = "meta.json", "scenes.parquet", "qa.parquet"
 
@@ -59,21 +62,22 @@ class VQASummary:
 
 
 def encode_png(img: np.ndarray) -> bytes:
+    """RGB [H, W, 3] or single-channel [H, W] uint8 -> PNG bytes."""
     import cv2
 
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1] if img.ndim == 3 else img))
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
 
 
-def decode_png(data: bytes) -> np.ndarray:
+def decode_png(data: bytes, gray: bool = False) -> np.ndarray:
     import cv2
 
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if gray else cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("corrupt PNG bytes in the VQA corpus")
-    return np.ascontiguousarray(img[..., ::-1])
+    return img if gray else np.ascontiguousarray(img[..., ::-1])
 
 
 def _prepare_out(out: str | Path, overwrite: bool) -> Path:
@@ -122,7 +126,7 @@ def collect_vqa(
     n_held = int(round(n_scenes * float(heldout_fraction)))
     held = set(np.random.default_rng([seed, 7]).permutation(n_scenes)[:n_held].tolist())
     env = TabletopEnv(TabletopConfig(image_size=int(image_size), n_objects=(2, 7), max_objects=8, cameras=CAMERAS))
-    scenes = {k: [] for k in ("scene_id", "split", "front", "wrist", "scene")}
+    scenes = {k: [] for k in ("scene_id", "split", *CAMERAS, *SEG_COLUMNS, "scene")}
     qa = {k: [] for k in ("scene_id", "split", "question", "answer", "qtype")}
     try:
         for i in tqdm(range(n_scenes), desc="vqa scenes", disable=not progress):
@@ -132,8 +136,10 @@ def collect_vqa(
             obs = env.reset(i, scene=scene)
             scenes["scene_id"].append(i)
             scenes["split"].append(split)
-            for cam in CAMERAS:
+            seg = env.render_segmentation()
+            for cam, col in zip(CAMERAS, SEG_COLUMNS):
                 scenes[cam].append(encode_png(obs.images[cam]))
+                scenes[col].append(encode_png(seg[cam]))
             scenes["scene"].append(json.dumps(scene.to_dict()))
             for item in scene_questions(scene, env.eef_pos, rng, per_scene):
                 qa["scene_id"].append(i)
@@ -151,6 +157,7 @@ def collect_vqa(
                 "split": pa.array(scenes["split"], pa.string()),
                 "front": pa.array(scenes["front"], pa.binary()),
                 "wrist": pa.array(scenes["wrist"], pa.binary()),
+                **{c: pa.array(scenes[c], pa.binary()) for c in SEG_COLUMNS},
                 "scene": pa.array(scenes["scene"], pa.string()),
             }
         ),
@@ -222,12 +229,15 @@ class VQACorpus:
         qa = pq.read_table(self.path / QA_FILE).to_pydict()
         keep = [i for i, s in enumerate(qa["split"]) if split == "all" or s == split]
         self._qa = {k: [v[i] for i in keep] for k, v in qa.items()}
-        sc = pq.read_table(self.path / SCENES_FILE, columns=["scene_id", "split", *CAMERAS]).to_pydict()
-        self._png = {
-            sid: {c: sc[c][i] for c in CAMERAS}
-            for i, sid in enumerate(sc["scene_id"])
-            if split == "all" or sc["split"][i] == split
-        }
+        names = pq.read_schema(self.path / SCENES_FILE).names
+        self.has_segmentation = all(c in names for c in SEG_COLUMNS)
+        cols = ["scene_id", "split", *CAMERAS, "scene", *(SEG_COLUMNS if self.has_segmentation else ())]
+        sc = pq.read_table(self.path / SCENES_FILE, columns=cols).to_pydict()
+        rows = [i for i, s in enumerate(sc["split"]) if split == "all" or s == split]
+        self._png = {sc["scene_id"][i]: {c: sc[c][i] for c in CAMERAS} for i in rows}
+        self._seg_png = {sc["scene_id"][i]: {c: sc[k][i] for c, k in zip(CAMERAS, SEG_COLUMNS)}
+                         for i in rows} if self.has_segmentation else {}
+        self._scene_json = {sc["scene_id"][i]: sc["scene"][i] for i in rows}
         self._decoded: dict[int, dict[str, np.ndarray]] = {}
 
     def __len__(self) -> int:
@@ -237,6 +247,18 @@ class VQACorpus:
         if scene_id not in self._decoded:
             self._decoded[scene_id] = {c: decode_png(b) for c, b in self._png[scene_id].items()}
         return self._decoded[scene_id]
+
+    def segmentation(self, scene_id: int) -> dict[str, np.ndarray]:
+        """Camera -> uint8 [H, W] instance labels (the SEG_* convention of `sim.tabletop.env`)."""
+        if not self.has_segmentation:
+            raise ValueError(
+                f"{self.path} (format version {self.meta.get('version')}) has no segmentation columns {SEG_COLUMNS}; "
+                f"regenerate it with `python collect.py kind=vqa out={self.path} overwrite=true` (version {VERSION})")
+        return {c: decode_png(b, gray=True) for c, b in self._seg_png[scene_id].items()}
+
+    def scene(self, scene_id: int) -> dict:
+        """The scene's SceneSpec.to_dict()."""
+        return json.loads(self._scene_json[scene_id])
 
     def __getitem__(self, i: int) -> VQAItem:
         if not -len(self) <= i < len(self):

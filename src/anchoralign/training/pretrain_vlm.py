@@ -2,9 +2,10 @@
 
 `python train.py +experiment=pretrain_vlm` -> `run_pretrain(cfg)`: builds the tiny Prismatic-style
 composite from random weights, trains the whole network with the next-token loss on the answers
-(captions are answers to a describe-question), logs to TensorBoard in `<run>/tb`, scores the
-held-out split, and writes a self-contained backbone folder `<run>/export/backbone` (config.json,
-model.safetensors, tokenizer/) that `load_tiny_vlm(path)` reads. With `pretrain.install: true`
+(captions are answers to a describe-question; with `pretrain.patch_loss_weight > 0` also a dense
+per-patch colour/kind loss on the projected patches, from the corpus's instance labels), logs to
+TensorBoard in `<run>/tb`, scores the held-out split, and writes a self-contained backbone folder
+`<run>/export/backbone` (config.json, model.safetensors, tokenizer/) that `load_tiny_vlm(path)` reads. With `pretrain.install: true`
 the folder is also copied to `src/anchoralign/assets/tiny_vlm/` (what `backbone=tiny_vlm` loads).
 """
 
@@ -18,9 +19,13 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
+from torch import nn
+from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset
 
+from anchoralign.data.schema import CAMERAS
 from anchoralign.evaluation.vqa import VQAExample, images_to_tensor, open_corpus, score_examples
 
 
@@ -63,7 +68,7 @@ class SceneQADataset(Dataset):
     sequence (the same loss as one sequence per question, several times cheaper).
     """
 
-    def __init__(self, corpus, limit_items: int | None = None):
+    def __init__(self, corpus, limit_items: int | None = None, patch_grid: int | None = None):
         by_scene: dict[int, list[tuple[str, str, str]]] = {}
         images: dict[int, torch.Tensor] = {}
         for i, item in enumerate(corpus):
@@ -78,6 +83,18 @@ class SceneQADataset(Dataset):
         self.scene_ids = sorted(by_scene)
         self.images = torch.stack([images[s] for s in self.scene_ids])
         self.qas = [by_scene[s] for s in self.scene_ids]
+        # dense vision targets [scenes, cameras * grid^2] (data/vqa_patches.py), when asked for
+        self.patch_colour = self.patch_kind = None
+        if patch_grid:
+            from anchoralign.data.vqa_patches import patch_targets
+
+            cols, kinds = [], []
+            for sid in self.scene_ids:
+                seg, scene = corpus.segmentation(sid), corpus.scene(sid)
+                per_cam = [patch_targets(seg[c], scene, patch_grid) for c in CAMERAS]
+                cols.append(np.concatenate([c for c, _ in per_cam]))
+                kinds.append(np.concatenate([k for _, k in per_cam]))
+            self.patch_colour, self.patch_kind = torch.from_numpy(np.stack(cols)), torch.from_numpy(np.stack(kinds))
 
     def __len__(self) -> int:
         return len(self.scene_ids)
@@ -91,9 +108,12 @@ class SceneQADataset(Dataset):
 
     def collate(self, idx: list[int]) -> dict[str, Any]:
         ix = torch.tensor(idx)
-        return {"images": self.images[ix].float().div(255.0),
-                "questions": [[q for q, _, _ in self.qas[i]] for i in idx],
-                "answers": [[a for _, a, _ in self.qas[i]] for i in idx]}
+        batch = {"images": self.images[ix].float().div(255.0),
+                 "questions": [[q for q, _, _ in self.qas[i]] for i in idx],
+                 "answers": [[a for _, a, _ in self.qas[i]] for i in idx]}
+        if self.patch_colour is not None:
+            batch["patch_colour"], batch["patch_kind"] = self.patch_colour[ix], self.patch_kind[ix]
+        return batch
 
     def examples(self, limit: int | None = None) -> list[VQAExample]:
         out = []
@@ -113,10 +133,20 @@ VISION_SIDE = ("vision_backbone.", "projector.")
 class VLMPretrainModule(L.LightningModule):
     def __init__(self, backbone, lr: float = 1e-3, weight_decay: float = 0.01, warmup_steps: int = 100,
                  max_steps: int = 3000, min_lr_ratio: float = 0.05, loss_weighting: str = "token",
-                 vision_lr_scale: float = 1.0):
+                 vision_lr_scale: float = 1.0, patch_loss_weight: float = 0.0):
         super().__init__()
         if not vision_lr_scale > 0:
             raise ValueError(f"pretrain.vision_lr_scale must be > 0, got {vision_lr_scale}")
+        if not patch_loss_weight >= 0:
+            raise ValueError(f"pretrain.patch_loss_weight must be >= 0, got {patch_loss_weight}")
+        self.patch_loss_weight = patch_loss_weight
+        if patch_loss_weight > 0:
+            # linear read-outs of the projected patches (the LM's vision inputs); not exported
+            from anchoralign.data.vqa_patches import PATCH_COLOURS, PATCH_KINDS
+
+            d = backbone.hidden_size
+            self.patch_heads = nn.ModuleDict({"colour": nn.Linear(d, len(PATCH_COLOURS)),
+                                              "kind": nn.Linear(d, len(PATCH_KINDS))})
         self.vision_lr_scale = vision_lr_scale
         self.loss_weighting = loss_weighting
         self.backbone = backbone
@@ -124,15 +154,36 @@ class VLMPretrainModule(L.LightningModule):
         self.warmup_steps, self.max_steps, self.min_lr_ratio = warmup_steps, max_steps, min_lr_ratio
         self.val_examples: list[VQAExample] = []
 
+    def _losses(self, batch, weighting: str) -> tuple[torch.Tensor, dict[str, tuple[torch.Tensor, torch.Tensor]]]:
+        """(answer loss, {patch term: (loss, accuracy)}); the towers run once for both."""
+        patches = self.backbone.embed_images(batch["images"])
+        answer = self.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"],
+                                                  weighting=weighting, patches=patches)
+        terms = {}
+        if self.patch_loss_weight > 0:
+            if "patch_kind" not in batch:
+                raise ValueError("pretrain.patch_loss_weight > 0 needs a corpus with segmentation (format version >= 2)")
+            for name, head in self.patch_heads.items():
+                logits, tgt = head(patches).flatten(0, 1), batch[f"patch_{name}"].flatten()
+                terms[name] = (F.cross_entropy(logits, tgt), (logits.argmax(-1) == tgt).float().mean())
+        return answer, terms
+
+    def _log_step(self, prefix: str, batch, answer, terms) -> torch.Tensor:
+        n = sum(len(q) for q in batch["questions"])
+        total = answer + self.patch_loss_weight * sum((loss for loss, _ in terms.values()), answer.new_zeros(()))
+        self.log(f"{prefix}/loss", total, prog_bar=True, batch_size=n)
+        if terms:
+            self.log(f"{prefix}/answer_loss", answer, batch_size=n)
+            for name, (loss, acc) in terms.items():
+                self.log(f"{prefix}/patch_{name}_loss", loss, batch_size=n)
+                self.log(f"{prefix}/patch_{name}_acc", acc, batch_size=n, prog_bar=prefix == "val")
+        return total
+
     def training_step(self, batch, _idx):
-        loss = self.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"],
-                                                weighting=self.loss_weighting)
-        self.log("train/loss", loss, prog_bar=True, batch_size=sum(len(q) for q in batch["questions"]))
-        return loss
+        return self._log_step("train", batch, *self._losses(batch, self.loss_weighting))
 
     def validation_step(self, batch, _idx):
-        loss = self.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"])
-        self.log("val/loss", loss, prog_bar=True, batch_size=sum(len(q) for q in batch["questions"]))
+        self._log_step("val", batch, *self._losses(batch, "token"))
 
     def on_validation_epoch_end(self):
         if self.val_examples and not self.trainer.sanity_checking:
@@ -146,7 +197,8 @@ class VLMPretrainModule(L.LightningModule):
         # the randomly initialised projector washes the image signal out before the LM has learnt to
         # attend to it; the LM then stays near chance (benchmarks/vision_needle.py, trainable_towers).
         groups: dict[tuple[bool, bool], list] = {}
-        for n, p in self.backbone.named_parameters():
+        for n, p in self.named_parameters():
+            n = n.removeprefix("backbone.")
             if p.requires_grad:
                 decayed = not (p.dim() < 2 or "norm" in n or "embed" in n)
                 groups.setdefault((n.startswith(VISION_SIDE), decayed), []).append(p)
@@ -187,8 +239,8 @@ def ensure_corpus(pc) -> Path:
     return path
 
 
-def _load_split(path: Path, split: str, limit: int | None = None) -> SceneQADataset:
-    return SceneQADataset(open_corpus(path, split), limit_items=limit)
+def _load_split(path: Path, split: str, limit: int | None = None, patch_grid: int | None = None) -> SceneQADataset:
+    return SceneQADataset(open_corpus(path, split), limit_items=limit, patch_grid=patch_grid)
 
 
 def run_pretrain(cfg) -> dict:
@@ -206,21 +258,25 @@ def run_pretrain(cfg) -> dict:
     L.seed_everything(seed, workers=True)
     run = run_dir_from_cfg(cfg)
     corpus = ensure_corpus(pc)
-    train = _load_split(corpus, pc.train_split, pc.get("max_train_items"))
-    val = _load_split(corpus, pc.eval_split, pc.get("max_eval_items"))
-    print(f"[pretrain_vlm] corpus {corpus}: {train.num_questions} train questions ({len(train)} scenes), "
-          f"{val.num_questions} {pc.eval_split} questions ({len(val)} scenes)")
 
     if pc.get("init_from"):  # continued pretraining from a backbone folder (e.g. a previous run's export)
         from anchoralign.models.backbones.prismatic import PrismaticBackbone
 
         backbone = PrismaticBackbone.from_pretrained(resolve_path(pc.init_from)).train()
     else:
-        backbone = build_tiny_vlm(seed=seed, num_cameras=int(pc.get("num_cameras", 2)))
+        backbone = build_tiny_vlm(seed=seed, num_cameras=int(pc.get("num_cameras", 2)),
+                                  patch_size=int(pc.get("patch_size", 8)), projector_merge=int(pc.get("projector_merge", 1)))
+    patch_w = float(pc.get("patch_loss_weight", 0.0))
+    # the dense targets live on the LM's vision-token grid (after any patch merge)
+    grid = math.isqrt(backbone.num_vision_tokens // backbone.num_cameras) if patch_w > 0 else None
+    train = _load_split(corpus, pc.train_split, pc.get("max_train_items"), grid)
+    val = _load_split(corpus, pc.eval_split, pc.get("max_eval_items"), grid)
+    print(f"[pretrain_vlm] corpus {corpus}: {train.num_questions} train questions ({len(train)} scenes), "
+          f"{val.num_questions} {pc.eval_split} questions ({len(val)} scenes)")
     module = VLMPretrainModule(backbone, lr=float(pc.lr), weight_decay=float(pc.weight_decay),
                                warmup_steps=int(pc.warmup_steps), max_steps=int(pc.max_steps),
                                loss_weighting=str(pc.get("loss_weighting", "token")),
-                               vision_lr_scale=float(pc.get("vision_lr_scale", 1.0)))
+                               vision_lr_scale=float(pc.get("vision_lr_scale", 1.0)), patch_loss_weight=patch_w)
     module.val_examples = val.examples(int(pc.get("val_generate_items", 256)))
     g = torch.Generator().manual_seed(seed)
     train_dl = DataLoader(train, batch_size=int(pc.scenes_per_batch), shuffle=True, drop_last=True, generator=g,

@@ -15,6 +15,7 @@ Patches go after the first prompt token as in VLA-Adapter (`_build_multimodal_at
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -65,6 +66,9 @@ class PrismaticConfig:
     prompt_style: str = "qwen"
     resize_mode: str = "bicubic"
     camera_names: list[str] = field(default_factory=lambda: ["front", "wrist"])
+    # k > 1: each k x k block of neighbouring patches is concatenated into one vector before the
+    # projector (Qwen2-VL's patch merger), so the LM gets 1/k^2 as many vision tokens. Prismatic: 1.
+    projector_merge: int = 1
 
     def dino_config(self):
         kw = dict(self.dino)
@@ -170,7 +174,12 @@ class PrismaticBackbone(VLMBackbone):
         lcfg = config.llm_config()
         if len(tokenizer) > lcfg.vocab_size:
             raise ValueError(f"tokenizer has {len(tokenizer)} tokens but the LLM vocab_size is {lcfg.vocab_size}")
-        self.projector = FusedGELUMLPProjector(self.vision_backbone.embed_dim, lcfg.hidden_size)
+        k = int(config.projector_merge)
+        grid = math.isqrt(self.vision_backbone.num_patches)
+        if k < 1 or grid % k:
+            raise ValueError(f"projector_merge={config.projector_merge} must be >= 1 and divide the {grid}x{grid} patch grid")
+        self.merge = k
+        self.projector = FusedGELUMLPProjector(self.vision_backbone.embed_dim * k * k, lcfg.hidden_size)
         self.language_model = Qwen2ForCausalLM(lcfg)
         self.hidden_size = lcfg.hidden_size
         self.num_layers = lcfg.num_hidden_layers
@@ -184,7 +193,7 @@ class PrismaticBackbone(VLMBackbone):
     # --- sizes -----------------------------------------------------------------------
     @property
     def num_vision_tokens(self) -> int:
-        return self.num_cameras * self.vision_backbone.num_patches
+        return self.num_cameras * self.vision_backbone.num_patches // self.merge**2
 
     @property
     def lm_head(self) -> nn.Module:
@@ -199,8 +208,19 @@ class PrismaticBackbone(VLMBackbone):
     def embed_images(self, images: torch.Tensor) -> torch.Tensor:
         """[B, N_cam, 3, H, W] -> projected patches [B, N_cam * P, d] (camera order kept)."""
         b, n = images.shape[:2]
-        feats = self.vision_backbone(images.flatten(0, 1))
+        feats = self.merge_patches(self.vision_backbone(images.flatten(0, 1)))
         return self.projector(feats).reshape(b, n * feats.shape[1], -1)
+
+    def merge_patches(self, feats: torch.Tensor) -> torch.Tensor:
+        """[M, g*g, D] row-major patches -> [M, (g/k)^2, k*k*D], each k x k block concatenated
+        (row-major within the block); the identity for k = 1."""
+        k = self.merge
+        if k == 1:
+            return feats
+        m, p, d = feats.shape
+        g = math.isqrt(p)
+        x = feats.reshape(m, g // k, k, g // k, k, d).permute(0, 1, 3, 2, 4, 5)
+        return x.reshape(m, (g // k) ** 2, k * k * d)
 
     def _encode(self, texts: Sequence[str]) -> list[list[int]]:
         return [self._tokenizer(t, add_special_tokens=False)["input_ids"] for t in texts]
@@ -289,7 +309,7 @@ class PrismaticBackbone(VLMBackbone):
 
     def packed_answer_loss(
         self, images: torch.Tensor, questions: Sequence[Sequence[str]], answers: Sequence[Sequence[str]],
-        weighting: str = "token",
+        weighting: str = "token", patches: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """`answer_loss` for many questions per image set, computed in one sequence per image set.
 
@@ -298,7 +318,8 @@ class PrismaticBackbone(VLMBackbone):
         prefix and itself. The loss therefore equals `answer_loss` on the flattened (images, question,
         answer) list, at a fraction of the cost (vision towers once per image set, prefix once).
         `weighting="question"` averages per question first, so a long caption counts as much as a
-        one-word answer (with "token", captions carry most of the loss).
+        one-word answer (with "token", captions carry most of the loss). `patches` is
+        `embed_images(images)` when the caller has it already (pretraining's dense vision loss).
         """
         if weighting not in ("token", "question"):
             raise ValueError(f"weighting must be 'token' or 'question', got {weighting!r}")
@@ -306,7 +327,7 @@ class PrismaticBackbone(VLMBackbone):
         if len(answers) != s_n:
             raise ValueError(f"{s_n} question lists but {len(answers)} answer lists")
         self.check_images(images, s_n)
-        patches = self.embed_images(images)
+        patches = self.embed_images(images) if patches is None else patches
         nv, d = patches.shape[1], patches.shape[2]
         dev = patches.device
         flat_ids, seq_rows, seq_cols = [], [], []

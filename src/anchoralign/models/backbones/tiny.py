@@ -19,10 +19,11 @@ from .tokenizer import build_tiny_tokenizer
 ASSET_DIR_NAME = "tiny_vlm"
 
 
-def tiny_config(vocab_size: int, num_cameras: int = 2, image_size: int = 64) -> PrismaticConfig:
+def tiny_config(vocab_size: int, num_cameras: int = 2, image_size: int = 64, patch_size: int = 8,
+                projector_merge: int = 1) -> PrismaticConfig:
     tower = dict(
         hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2,
-        image_size=image_size, patch_size=8, layer_norm_eps=1e-6,
+        image_size=image_size, patch_size=patch_size, layer_norm_eps=1e-6,
     )
     llm = dict(
         vocab_size=vocab_size, hidden_size=128, intermediate_size=384, num_hidden_layers=4,
@@ -44,14 +45,19 @@ def tiny_config(vocab_size: int, num_cameras: int = 2, image_size: int = 64) -> 
         prompt_style="plain",
         resize_mode="bilinear",
         camera_names=["front", "wrist"][:num_cameras] if num_cameras <= 2 else [f"cam{i}" for i in range(num_cameras)],
+        projector_merge=projector_merge,
     )
 
 
-def build_tiny_vlm(seed: int = 0, num_cameras: int = 2, tokenizer=None) -> PrismaticBackbone:
-    """A randomly initialised tiny VLM (what pretraining starts from and tests build)."""
+def build_tiny_vlm(seed: int = 0, num_cameras: int = 2, tokenizer=None, patch_size: int = 8,
+                   projector_merge: int = 1) -> PrismaticBackbone:
+    """A randomly initialised tiny VLM (what pretraining starts from and tests build). patch_size=4
+    with projector_merge=2 keeps the 64 LM tokens per image of the default and gives the towers
+    4x finer patches (benchmarks/tower_shapes.py)."""
     tokenizer = tokenizer or build_tiny_tokenizer()
     torch.manual_seed(seed)
-    return PrismaticBackbone(tiny_config(len(tokenizer), num_cameras=num_cameras), tokenizer)
+    cfg = tiny_config(len(tokenizer), num_cameras=num_cameras, patch_size=patch_size, projector_merge=projector_merge)
+    return PrismaticBackbone(cfg, tokenizer)
 
 
 def tiny_vlm_asset_dir() -> Path:

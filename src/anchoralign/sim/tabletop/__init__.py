@@ -4,6 +4,7 @@ API (stable; other modules code against it):
   sample_scene(rng_or_seed, split="train"|"heldout", n_objects=(3, 4), n_plates=1) -> SceneSpec
   env = TabletopEnv(TabletopConfig(...)); obs = env.reset(seed, scene=None)
   obs, success, done, info = env.step(action7)     # project-convention action (DESIGN.md §4)
+  env.render_segmentation() -> {camera: uint8 [H, W]}  # instance labels (env.SEG_* convention)
   ScriptedExpert(env).act(obs) -> action7
 """
 

@@ -26,6 +26,9 @@ from .task import FRONT_CAMERA, WRIST_CAMERA, TabletopTask
 CAMERA_NAMES = {"front": FRONT_CAMERA, "wrist": WRIST_CAMERA}
 SUCCESS_MAX_LIFT = 0.02
 ARM_RGBA = (0.85, 0.85, 0.88, 1.0)
+# Instance labels of `TabletopEnv.render_segmentation`: 0 is table/floor/arm, object slot k is k + 1,
+# plate j is SEG_PLATE + j, the gripper is SEG_GRIPPER.
+SEG_PLATE, SEG_GRIPPER = 200, 250
 HAND_RGBA = (0.25, 0.25, 0.28, 1.0)
 
 
@@ -157,6 +160,27 @@ class TabletopEnv:
         for key, cam in self.camera_names.items():
             self._renderer.update_scene(self.data, camera=cam, scene_option=self._vopt)
             out[key] = self._renderer.render().copy()
+        return out
+
+    def render_segmentation(self) -> dict[str, np.ndarray]:
+        """Per-pixel instance labels (uint8 [H, W], the SEG_* convention) of each camera, aligned
+        with `render()`: dense supervision for the tiny VLM's vision side."""
+        m, b = self.model, self.bank
+        lut = np.zeros(m.ngeom + 1, np.uint8)  # index -1 (no geom) -> 0
+        for (i, _), ids in b.geoms.items():
+            lut[ids] = i + 1
+        lut[b.plate_geom] = SEG_PLATE + np.arange(b.n_plates)
+        lut[self._grip_geoms] = SEG_GRIPPER
+        out = {}
+        self._renderer.enable_segmentation_rendering()
+        try:
+            for key, cam in self.camera_names.items():
+                self._renderer.update_scene(self.data, camera=cam, scene_option=self._vopt)
+                seg = self._renderer.render()
+                ids = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+                out[key] = lut[ids]
+        finally:
+            self._renderer.disable_segmentation_rendering()
         return out
 
     def proprio(self) -> np.ndarray:

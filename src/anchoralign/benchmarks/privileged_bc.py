@@ -1,0 +1,212 @@
+"""How far can behaviour cloning get on the embedded demos when perception is solved? (prints a table)
+
+    python -m anchoralign.benchmarks.privileged_bc [--demos 50,100,200] [--episodes 50] [--steps 4000]
+
+An MLP reads the proprio plus the true target-object and plate positions (what the scripted expert
+reads; no images) and predicts the K-action chunk with the Bridge Attention head's L1 loss. It is
+scored on the standard `tabletop` suite through the evaluation runner, each chunk executed
+open-loop as the VLA executes its chunks (`--replan-every k` replans every k steps instead). Its
+success is the ceiling that the demos themselves (how many, K, open-loop chunks) put on any policy
+trained on them: a VLA that must also *see* the target cannot do better.
+
+Demos are the scripted expert's successful episodes with `collect_demos`' seeds
+(`seed * 1_000_003 + attempt`), so the first N are the default dataset's first N episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from anchoralign.data.collect import EPISODE_SEED_STRIDE
+
+FEATURES = ("target_x", "target_y", "target_height", "plate_x", "plate_y")
+
+
+def scene_features(scene) -> np.ndarray:
+    """The privileged input: the target's spec position and height, the target plate's position."""
+    o, p = scene.objects[scene.target], scene.plates[scene.target_plate]
+    return np.array([o.xy[0], o.xy[1], o.height, p.xy[0], p.xy[1]], np.float32)
+
+
+@dataclass
+class PrivilegedDemos:
+    proprio: np.ndarray  # [N, 8]
+    features: np.ndarray  # [N, len(FEATURES)]
+    actions: np.ndarray  # [N, 7]
+    episode: np.ndarray  # [N] episode index, frames in time order
+    wall_s: float
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.episode.max()) + 1 if len(self.episode) else 0
+
+    def first(self, n: int) -> "PrivilegedDemos":
+        keep = self.episode < n
+        return PrivilegedDemos(self.proprio[keep], self.features[keep], self.actions[keep], self.episode[keep], self.wall_s)
+
+    def chunks(self, k: int) -> np.ndarray:
+        """[N, k, 7] targets: actions t..t+k-1, the episode's last action repeated past its end."""
+        out = np.empty((len(self.actions), k, 7), np.float32)
+        for e in np.unique(self.episode):
+            idx = np.flatnonzero(self.episode == e)
+            for j, i in enumerate(idx):
+                out[i] = self.actions[idx[np.minimum(np.arange(j, j + k), len(idx) - 1)]]
+        return out
+
+
+def collect_privileged(n_episodes: int, seed: int = 0, max_steps: int = 150, progress: bool = True) -> PrivilegedDemos:
+    """The scripted expert's successful episodes, recorded with the privileged features."""
+    from tqdm.auto import tqdm
+
+    from anchoralign.sim.tabletop import ScriptedExpert, TabletopConfig, TabletopEnv
+
+    t0 = time.perf_counter()
+    env = TabletopEnv(TabletopConfig(image_size=16, max_steps=max_steps, split="train"))  # images unused
+    cols: dict[str, list] = {"proprio": [], "features": [], "actions": [], "episode": []}
+    kept = tried = 0
+    try:
+        with tqdm(total=n_episodes, desc="privileged demos", unit="ep", disable=not progress) as bar:
+            while kept < n_episodes:
+                if tried >= 2 * n_episodes + 10:
+                    raise RuntimeError(f"the expert kept only {kept} of {tried} episodes")
+                obs = env.reset(seed * EPISODE_SEED_STRIDE + tried)
+                tried += 1
+                expert, f = ScriptedExpert(env), scene_features(env.scene)
+                ep: dict[str, list] = {"proprio": [], "actions": []}
+                done = success = False
+                while not done:
+                    a = np.asarray(expert.act(obs), np.float32)
+                    ep["proprio"].append(obs.proprio)
+                    ep["actions"].append(a)
+                    obs, success, done, _ = env.step(a)
+                if success:
+                    cols["proprio"] += ep["proprio"]
+                    cols["actions"] += ep["actions"]
+                    cols["features"] += [f] * len(ep["actions"])
+                    cols["episode"] += [kept] * len(ep["actions"])
+                    kept += 1
+                    bar.update(1)
+    finally:
+        env.close()
+    return PrivilegedDemos(np.stack(cols["proprio"]), np.stack(cols["features"]), np.stack(cols["actions"]),
+                           np.asarray(cols["episode"]), time.perf_counter() - t0)
+
+
+class PrivilegedMLP(nn.Module):
+    """(proprio, privileged features) -> [K, 7] action chunk; inputs z-scored with the demos' stats."""
+
+    def __init__(self, in_dim: int, chunk_size: int, width: int = 256):
+        super().__init__()
+        self.chunk_size = chunk_size
+        self.register_buffer("mean", torch.zeros(in_dim))
+        self.register_buffer("std", torch.ones(in_dim))
+        self.net = nn.Sequential(nn.Linear(in_dim, width), nn.GELU(), nn.Linear(width, width), nn.GELU(),
+                                 nn.Linear(width, chunk_size * 7))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net((x - self.mean) / self.std).view(-1, self.chunk_size, 7)
+
+
+def fit(demos: PrivilegedDemos, chunk_size: int = 8, steps: int = 4000, batch_size: int = 256, lr: float = 1e-3,
+        seed: int = 0) -> tuple[PrivilegedMLP, float]:
+    """Train the MLP with L1 on the chunks; returns (model, final training L1 over all frames)."""
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    x = torch.from_numpy(np.concatenate([demos.proprio, demos.features], 1))
+    y = torch.from_numpy(demos.chunks(chunk_size))
+    model = PrivilegedMLP(x.shape[1], chunk_size)
+    model.mean.copy_(x.mean(0))
+    model.std.copy_(x.std(0) + 1e-6)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    for _ in range(steps):
+        b = torch.randint(0, len(x), (batch_size,), generator=g)
+        loss = F.l1_loss(model(x[b]), y[b])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        final = float(F.l1_loss(model(x), y))
+    return model.eval(), final
+
+
+class PrivilegedBCPolicy:
+    """A RolloutPolicy that reads the privileged features from its env's current scene."""
+
+    def __init__(self, model: PrivilegedMLP, env):
+        self.model, self.env = model, env
+        self.chunk_size = model.chunk_size
+
+    def reset(self) -> None:
+        pass
+
+    @torch.no_grad()
+    def act_chunk(self, obs) -> np.ndarray:
+        x = np.concatenate([np.asarray(obs.proprio, np.float32), scene_features(self.env.scene)])
+        return self.model(torch.from_numpy(x)[None])[0].numpy()
+
+
+@dataclass
+class PrivilegedBCFactory:
+    """Picklable for the runner's worker processes: carries the weights, builds a policy per env."""
+
+    state: dict
+    in_dim: int
+    chunk_size: int
+    name: str = "privileged_bc"
+
+    def __call__(self, env) -> PrivilegedBCPolicy:
+        model = PrivilegedMLP(self.in_dim, self.chunk_size)
+        model.load_state_dict(self.state)
+        return PrivilegedBCPolicy(model.eval(), env)
+
+
+def factory_for(model: PrivilegedMLP) -> PrivilegedBCFactory:
+    return PrivilegedBCFactory({k: v.clone() for k, v in model.state_dict().items()}, int(model.mean.numel()),
+                               model.chunk_size)
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    from anchoralign.evaluation.runner import evaluate
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", default="50,100,200", help="comma-separated demo counts (each trains its own MLP)")
+    ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes on the tabletop suite")
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--chunk-size", type=int, default=8)
+    ap.add_argument("--replan-every", type=int, default=None, help="default: execute each chunk open-loop")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    counts = sorted({int(c) for c in args.demos.split(",")})
+    if counts[0] < 1:
+        raise SystemExit("--demos: counts must be >= 1")
+    torch.set_num_threads(1)
+    demos = collect_privileged(counts[-1], seed=args.seed)
+    print(f"collected {demos.n_episodes} privileged demos ({len(demos.actions)} frames) in {demos.wall_s:.0f} s")
+    rows = []
+    for n in counts:
+        t0 = time.perf_counter()
+        model, l1 = fit(demos.first(n), chunk_size=args.chunk_size, steps=args.steps, seed=args.seed)
+        res = evaluate(factory_for(model), "tabletop", episodes=args.episodes, workers=args.workers,
+                       replan_every=args.replan_every, progress=True, checkpoint_name=f"privileged_bc_{n}",
+                       measure_alignment=False)
+        rows.append({"demos": n, "frames": int((demos.episode < n).sum()), "train_l1": l1,
+                     "success": float(res.summary["pooled"]), "episodes": args.episodes,
+                     "wall_s": time.perf_counter() - t0})
+    replan = f"replan every {args.replan_every}" if args.replan_every else f"open-loop chunks of {args.chunk_size}"
+    print(f"\nprivileged BC on tabletop ({args.episodes} episodes, {replan}, {args.steps} steps)")
+    print("| demos | frames | train L1 | success |\n|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['demos']} | {r['frames']} | {r['train_l1']:.4f} | {r['success']:.0%} |")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

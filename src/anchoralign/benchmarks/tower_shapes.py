@@ -1,0 +1,158 @@
+"""Can the tiny VLM's vision towers learn what shape an object is? (prints a table)
+
+    python -m anchoralign.benchmarks.tower_shapes [--corpus data/vqa] [--steps 1000] [--arms a,b,...]
+
+The shipped tiny VLM reads colours but barely shapes (held-out VQA "shape" ~25 %, chance 20 %).
+This probe takes the language model out: each object's projected patches, weighted by the share
+of its pixels in each patch (the corpus's instance labels, `data/vqa_patches.py`), are averaged,
+and a linear head names its shape (5 shapes, chance 20 %). Towers, projector and head train
+together with AdamW on the train split's front and wrist images; accuracy is over the objects of
+held-out scenes. What this can reach bounds what the VLM's shape answers can reach. Arms:
+
+- `default`: the tiny VLM's towers at init (64x64, patch 8, width 64, 2 layers);
+- `patch4`: patch 4 (256 patches per image instead of 64);
+- `patch4_merge2`: patch 4, each 2x2 block merged before the projector (64 LM tokens, as `default`);
+- `wide`: width 128, 4 layers, 4 heads;
+- `shipped_frozen`: the shipped asset's towers and projector frozen, only the head trains (how much
+  shape its vision side already carries).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+# arm -> (tower config overrides, projector_merge)
+ARMS: dict[str, tuple[dict, int]] = {
+    "default": ({}, 1),
+    "patch4": ({"patch_size": 4}, 1),
+    "patch4_merge2": ({"patch_size": 4}, 2),
+    "wide": ({"hidden_size": 128, "intermediate_size": 256, "num_hidden_layers": 4, "num_attention_heads": 4}, 1),
+    "shipped_frozen": ({}, 1),
+}
+
+
+def load_objects(corpus, n_scenes: int | None, grid: int):
+    """Images [M, 3, H, W] (front and wrist of each scene), weights [M, 8, P], shape ids [M, 8]."""
+    from anchoralign.data.vqa_patches import object_patch_weights
+
+    ims, ws, ys = [], [], []
+    for sid in corpus.scene_ids[:n_scenes]:
+        img, seg, scene = corpus.images(sid), corpus.segmentation(sid), corpus.scene(sid)
+        for cam in ("front", "wrist"):
+            w, y = object_patch_weights(seg[cam], scene, grid)
+            ims.append(img[cam])
+            ws.append(w)
+            ys.append(y)
+    x = torch.from_numpy(np.stack(ims)).permute(0, 3, 1, 2).float().div(255.0)
+    return x, torch.from_numpy(np.stack(ws)), torch.from_numpy(np.stack(ys))
+
+
+def build_arm(arm: str, image_size: int):
+    """(backbone, frozen?) of one arm; only its vision side is used."""
+    from anchoralign.models.backbones.prismatic import PrismaticBackbone
+    from anchoralign.models.backbones.tiny import load_tiny_vlm, tiny_config
+    from anchoralign.models.backbones.tokenizer import build_tiny_tokenizer
+
+    if arm == "shipped_frozen":
+        return load_tiny_vlm(), True
+    tower, merge = ARMS[arm]
+    tok = build_tiny_tokenizer()
+    cfg = tiny_config(len(tok), image_size=image_size, projector_merge=merge)
+    cfg.dino.update(tower)
+    cfg.siglip.update(tower)
+    torch.manual_seed(0)
+    return PrismaticBackbone(cfg, tok), False
+
+
+def run_arm(arm: str, corpus_dir: str, steps: int, lr: float, batch: int, eval_every: int,
+            train_scenes: int, eval_scenes: int) -> dict:
+    from anchoralign.data.vqa import VQACorpus
+    from anchoralign.sim.tabletop.vocabulary import SHAPES
+
+    train, held = VQACorpus(corpus_dir, "train"), VQACorpus(corpus_dir, "heldout")
+    image_size = int(train.meta["image_size"])
+    bb, frozen = build_arm(arm, image_size)
+    vision, projector = bb.vision_backbone, bb.projector
+    tokens = bb.num_vision_tokens // bb.num_cameras
+    grid = math.isqrt(tokens)  # objects are pooled over the LM's vision tokens (after any merge)
+    x, w, y = load_objects(train, train_scenes, grid)
+    xe, we, ye = load_objects(held, eval_scenes, grid)
+    head = nn.Linear(projector.fc3.out_features, len(SHAPES))
+    params = list(head.parameters()) if frozen else [*vision.parameters(), *projector.parameters(), *head.parameters()]
+    vision.requires_grad_(not frozen)
+    projector.requires_grad_(not frozen)
+    opt = torch.optim.AdamW(params, lr=lr)
+
+    def logits(xb, wb):
+        return head(wb @ projector(bb.merge_patches(vision(xb))))
+
+    def accuracy() -> tuple[float, list[float]]:
+        vision.eval()
+        with torch.no_grad():
+            pred = torch.cat([logits(xe[i:i + 64], we[i:i + 64]).argmax(-1) for i in range(0, len(xe), 64)])
+        vision.train()
+        seen = ye >= 0
+        per = [float((pred[ye == k] == k).float().mean()) if (ye == k).any() else float("nan") for k in range(len(SHAPES))]
+        return float((pred[seen] == ye[seen]).float().mean()), per
+
+    g = torch.Generator().manual_seed(0)
+    curve, t_train = [], 0.0
+    for step in range(steps + 1):
+        if step % eval_every == 0 or step == steps:
+            acc, per = accuracy()
+            curve.append((step, acc))
+            print(f"[{arm}] step {step}: object shape accuracy {acc:.1%}", flush=True)
+        if step == steps:
+            break
+        t0 = time.perf_counter()
+        b = torch.randint(0, len(x), (batch,), generator=g)
+        loss = F.cross_entropy(logits(x[b], w[b]).flatten(0, 1), y[b].flatten(), ignore_index=-100)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        t_train += time.perf_counter() - t0
+    return {"arm": arm, "patches_per_image": vision.num_patches, "tokens_per_image": tokens, "ms_per_step": 1000 * t_train / max(1, steps),
+            "curve": curve, "final": curve[-1][1], "per_shape": dict(zip(SHAPES, per)),
+            "eval_objects": int((ye >= 0).sum())}
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--corpus", default="data/vqa", help="a VQA corpus with segmentation (format version 2)")
+    ap.add_argument("--arms", default=",".join(ARMS))
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--batch", type=int, default=32, help="images per step")
+    ap.add_argument("--eval-every", type=int, default=250)
+    ap.add_argument("--train-scenes", type=int, default=2000)
+    ap.add_argument("--eval-scenes", type=int, default=300)
+    args = ap.parse_args(argv)
+    arms = args.arms.split(",")
+    bad = [a for a in arms if a not in ARMS]
+    if bad:
+        raise SystemExit(f"unknown arm(s) {bad}; choose from {list(ARMS)}")
+    torch.set_num_threads(1)
+    rows = [run_arm(a, args.corpus, args.steps, args.lr, args.batch, args.eval_every, args.train_scenes,
+                    args.eval_scenes) for a in arms]
+    steps = [s for s, _ in rows[0]["curve"]]
+    print(f"\nobject shape accuracy on held-out scenes ({rows[0]['eval_objects']} objects, chance 20 %), lr {args.lr}, "
+          f"batch {args.batch}")
+    print("| arm | patches/image | LM tokens/image | ms/step | " + " | ".join(f"step {s}" for s in steps) + " | " +
+          " | ".join(rows[0]["per_shape"]) + " |")
+    print("|---|---:|---:|---:|" + "---:|" * (len(steps) + len(rows[0]["per_shape"])))
+    for r in rows:
+        print(f"| {r['arm']} | {r['patches_per_image']} | {r['tokens_per_image']} | {r['ms_per_step']:.0f} | "
+              + " | ".join(f"{a:.1%}" for _, a in r["curve"]) + " | "
+              + " | ".join(f"{v:.0%}" for v in r["per_shape"].values()) + " |")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,32 @@
+"""The privileged-BC ceiling benchmark: demos with true positions, an MLP, the evaluation runner."""
+
+import numpy as np
+
+from anchoralign.benchmarks.privileged_bc import (
+    FEATURES, PrivilegedDemos, collect_privileged, factory_for, fit, scene_features,
+)
+from anchoralign.sim.tabletop import sample_scene
+
+
+def test_chunks_repeat_the_last_action_within_each_episode():
+    a = np.arange(5 * 7, dtype=np.float32).reshape(5, 7)
+    d = PrivilegedDemos(np.zeros((5, 8)), np.zeros((5, len(FEATURES))), a, np.array([0, 0, 0, 1, 1]), 0.0)
+    c = d.chunks(3)
+    assert c.shape == (5, 3, 7)
+    np.testing.assert_array_equal(c[1], a[[1, 2, 2]])  # episode 0 ends at frame 2
+    np.testing.assert_array_equal(c[3], a[[3, 4, 4]])  # episode 1 never reaches into episode 0
+    assert d.first(1).actions.shape == (3, 7)
+
+
+def test_demos_use_the_default_collection_seeds_and_the_mlp_fits_them():
+    d = collect_privileged(2, seed=0, progress=False)
+    assert d.n_episodes == 2 and d.proprio.shape[1] == 8 and d.features.shape[1] == len(FEATURES)
+    # episode 0 is collect_demos' first attempt (seed 0): its features are that scene's
+    np.testing.assert_allclose(d.features[0], scene_features(sample_scene(0, split="train", n_objects=(3, 4), n_plates=1)))
+    model, l1 = fit(d, chunk_size=8, steps=300, seed=0)
+    baseline = float(np.abs(d.chunks(8) - d.actions.mean(0)).mean())  # predicting the mean action
+    assert l1 < 0.5 * baseline
+    policy = factory_for(model)(type("Env", (), {"scene": sample_scene(0, split="train", n_objects=(3, 4), n_plates=1)})())
+    obs = type("Obs", (), {"proprio": d.proprio[0]})()
+    chunk = policy.act_chunk(obs)
+    assert chunk.shape == (8, 7) and np.isfinite(chunk).all()
