@@ -65,7 +65,8 @@ def collect_privileged(n_episodes: int, seed: int = 0, max_steps: int = 150, pro
     """The scripted expert's successful episodes, recorded with the privileged features."""
     from tqdm.auto import tqdm
 
-    from anchoralign.sim.tabletop import ScriptedExpert, TabletopConfig, TabletopEnv
+    from anchoralign.data.collect import run_expert_episode
+    from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
 
     t0 = time.perf_counter()
     env = TabletopEnv(TabletopConfig(image_size=16, max_steps=max_steps, split="train"))  # images unused
@@ -76,27 +77,20 @@ def collect_privileged(n_episodes: int, seed: int = 0, max_steps: int = 150, pro
             while kept < n_episodes:
                 if tried >= 2 * n_episodes + 10:
                     raise RuntimeError(f"the expert kept only {kept} of {tried} episodes")
-                obs = env.reset(seed * EPISODE_SEED_STRIDE + tried)
+                ep = run_expert_episode(env, seed * EPISODE_SEED_STRIDE + tried, keep_images=False)
                 tried += 1
-                expert, f = ScriptedExpert(env), scene_features(env.scene)
-                ep: dict[str, list] = {"proprio": [], "actions": []}
-                done = success = False
-                while not done:
-                    a = np.asarray(expert.act(obs), np.float32)
-                    ep["proprio"].append(obs.proprio)
-                    ep["actions"].append(a)
-                    obs, success, done, _ = env.step(a)
-                if success:
-                    cols["proprio"] += ep["proprio"]
-                    cols["actions"] += ep["actions"]
-                    cols["features"] += [f] * len(ep["actions"])
-                    cols["episode"] += [kept] * len(ep["actions"])
+                if ep.success:
+                    n = len(ep.actions)
+                    cols["proprio"].append(ep.states)
+                    cols["actions"].append(ep.actions)
+                    cols["features"].append(np.repeat(scene_features(env.scene)[None], n, 0))
+                    cols["episode"].append(np.full(n, kept))
                     kept += 1
                     bar.update(1)
     finally:
         env.close()
-    return PrivilegedDemos(np.stack(cols["proprio"]), np.stack(cols["features"]), np.stack(cols["actions"]),
-                           np.asarray(cols["episode"]), time.perf_counter() - t0)
+    return PrivilegedDemos(*(np.concatenate(cols[k]) for k in ("proprio", "features", "actions", "episode")),
+                           time.perf_counter() - t0)
 
 
 class PrivilegedMLP(nn.Module):

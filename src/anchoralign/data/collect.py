@@ -30,6 +30,37 @@ CONFIG_KEYS = {"kind", "benchmark", "n_episodes", "n_scenes", "out", "seed", "im
 EPISODE_SEED_STRIDE = 1_000_003
 
 
+@dataclass
+class ExpertEpisode:
+    """One scripted-expert attempt; step t pairs the observation with the action taken from it."""
+
+    seed: int
+    success: bool
+    states: np.ndarray  # [T, 8] proprio
+    actions: np.ndarray  # [T, 7] float32
+    images: dict[str, np.ndarray]  # camera -> [T, H, W, 3] uint8; empty with keep_images=False
+
+
+def run_expert_episode(env, ep_seed: int, keep_images: bool = True) -> ExpertEpisode:
+    """Reset `env` (a TabletopEnv) to `ep_seed` and let the scripted expert act until the episode ends."""
+    from anchoralign.sim.tabletop import ScriptedExpert
+
+    obs = env.reset(ep_seed)
+    expert = ScriptedExpert(env)
+    imgs: dict[str, list[np.ndarray]] = {c: [] for c in env.cfg.cameras} if keep_images else {}
+    states, actions = [], []
+    success = done = False
+    while not done:
+        a = np.asarray(expert.act(obs), dtype=np.float32)
+        for c in imgs:
+            imgs[c].append(obs.images[c])
+        states.append(obs.proprio)
+        actions.append(a)
+        obs, success, done, _ = env.step(a)
+    return ExpertEpisode(int(ep_seed), bool(success), np.stack(states), np.stack(actions),
+                         {c: np.stack(v) for c, v in imgs.items()})
+
+
 class CollectConfigError(ValueError):
     """Bad collect input, raised before any simulation; the message says what to change."""
 
@@ -111,7 +142,7 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
 
     from anchoralign.data.lerobot.layout import IMAGE_PREFIX
     from anchoralign.data.lerobot.writer import LeRobotWriter
-    from anchoralign.sim.tabletop import ScriptedExpert, TabletopConfig, TabletopEnv
+    from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
 
     t_start = time.perf_counter()
     env = TabletopEnv(TabletopConfig(image_size=image_size, max_steps=max_steps, split="train"))
@@ -126,25 +157,14 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
                 ep_seed = seed * EPISODE_SEED_STRIDE + tried
                 tried += 1
                 t0 = time.perf_counter()
-                obs = env.reset(ep_seed)
-                expert = ScriptedExpert(env)
-                imgs: dict[str, list[np.ndarray]] = {c: [] for c in env.cfg.cameras}
-                states, actions = [], []
-                success = done = False
-                while not done:
-                    a = np.asarray(expert.act(obs), dtype=np.float32)
-                    for c in imgs:
-                        imgs[c].append(obs.images[c])
-                    states.append(obs.proprio)
-                    actions.append(a)
-                    obs, success, done, _ = env.step(a)
-                    steps += 1
+                ep = run_expert_episode(env, ep_seed)
+                steps += len(ep.actions)
                 sim_time += time.perf_counter() - t0
-                if success:
-                    w.add_episode(env.instruction, np.stack(states), np.stack(actions),
-                                  {IMAGE_PREFIX + c: np.stack(v) for c, v in imgs.items()})
+                if ep.success:
+                    w.add_episode(env.instruction, ep.states, ep.actions,
+                                  {IMAGE_PREFIX + c: v for c, v in ep.images.items()})
                     kept += 1
-                    frames += len(actions)
+                    frames += len(ep.actions)
                     kept_seeds.append(ep_seed)
                     bar.update(1)
                 bar.set_postfix(tried=tried, success=f"{kept / tried:.0%}")

@@ -22,15 +22,20 @@ _COLOUR_ID = {c: i for i, c in enumerate(PATCH_COLOURS)}
 _KIND_ID = {k: i for i, k in enumerate(PATCH_KINDS)}
 
 
+def _patch_pixels(seg: np.ndarray, grid: int) -> np.ndarray:
+    """Instance labels [H, H] -> [grid * grid, pixels per patch], patches row-major (the towers' order)."""
+    if seg.ndim != 2 or seg.shape[0] != seg.shape[1] or seg.shape[0] % grid:
+        raise ValueError(f"segmentation {seg.shape} does not split into a {grid}x{grid} patch grid; "
+                         "the corpus image_size must be a multiple of the backbone's patch grid")
+    p = seg.shape[0] // grid
+    return seg.reshape(grid, p, grid, p).transpose(0, 2, 1, 3).reshape(grid * grid, p * p)
+
+
 def patch_targets(seg: np.ndarray, scene: dict, grid: int, min_fraction: float = 0.0625) -> tuple[np.ndarray, np.ndarray]:
     """Instance labels uint8 [H, W] of one camera + its scene dict -> (colour ids, kind ids), each
     int64 [grid * grid] in row-major patch order (the towers' order)."""
-    h, w = seg.shape
-    if h != w or h % grid:
-        raise ValueError(f"segmentation {h}x{w} does not split into a {grid}x{grid} patch grid; "
-                         "the corpus image_size must be a multiple of the backbone's patch grid")
-    p = h // grid
-    patches = seg.reshape(grid, p, grid, p).transpose(0, 2, 1, 3).reshape(grid * grid, p * p)
+    patches = _patch_pixels(seg, grid)
+    p2 = patches.shape[1]
     labels = [int(v) for v in np.unique(patches) if v != 0]
     colour = np.zeros(grid * grid, np.int64)
     kind = np.zeros(grid * grid, np.int64)
@@ -38,7 +43,7 @@ def patch_targets(seg: np.ndarray, scene: dict, grid: int, min_fraction: float =
         return colour, kind
     counts = np.stack([(patches == v).sum(1) for v in labels], 1)  # [P, n_labels]
     best = counts.argmax(1)
-    keep = counts.max(1) >= max(1, math.ceil(min_fraction * p * p))
+    keep = counts.max(1) >= max(1, math.ceil(min_fraction * p2))
     objects = scene["objects"]
     for j, v in enumerate(labels):
         sel = keep & (best == j)
@@ -59,11 +64,7 @@ def object_patch_weights(seg: np.ndarray, scene: dict, grid: int, max_objects: i
     """Per object, the share of its visible pixels in each patch: (weights float32 [max_objects,
     grid * grid], shape ids int64 [max_objects] into SHAPES, -100 for absent or < min_pixels
     visible). `weights @ patch_features` pools an object's patches (the towers' shape probe)."""
-    h = seg.shape[0]
-    if seg.shape != (h, h) or h % grid:
-        raise ValueError(f"segmentation {seg.shape} does not split into a {grid}x{grid} patch grid")
-    p = h // grid
-    patches = seg.reshape(grid, p, grid, p).transpose(0, 2, 1, 3).reshape(grid * grid, p * p)
+    patches = _patch_pixels(seg, grid)
     objects = scene["objects"]
     if len(objects) > max_objects:
         raise ValueError(f"scene has {len(objects)} objects, more than max_objects={max_objects}")

@@ -5,8 +5,9 @@ composite from random weights, trains the whole network with the next-token loss
 (captions are answers to a describe-question; with `pretrain.patch_loss_weight > 0` also a dense
 per-patch colour/kind loss on the projected patches, from the corpus's instance labels), logs to
 TensorBoard in `<run>/tb`, scores the held-out split, and writes a self-contained backbone folder
-`<run>/export/backbone` (config.json, model.safetensors, tokenizer/) that `load_tiny_vlm(path)` reads. With `pretrain.install: true`
-the folder is also copied to `src/anchoralign/assets/tiny_vlm/` (what `backbone=tiny_vlm` loads).
+`<run>/export/backbone` (config.json, model.safetensors, tokenizer/) that `load_tiny_vlm(path)` reads.
+With `pretrain.install: true` the folder is also copied to `src/anchoralign/assets/tiny_vlm/`
+(what `backbone=tiny_vlm` loads).
 """
 
 from __future__ import annotations
