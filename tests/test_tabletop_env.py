@@ -160,3 +160,23 @@ def test_world_words_cover_instructions():
         for split in ("train", "heldout"):
             assert set(tokenize_words(sample_scene(seed, split=split).instruction)) <= words
     assert all(w == w.lower() for w in words)
+
+
+def test_an_env_dropped_without_close_leaves_newer_envs_frames_intact():
+    # mujoco.Renderer frees its GL objects in whichever context is current; under OSMesa a dropped
+    # older env used to delete the newer env's framebuffer (frames of mean ~25 instead of ~215)
+    import gc
+
+    old = TabletopEnv(TabletopConfig())
+    ref = old.reset(0).images
+    ref_seg = old.render_segmentation()
+    new = TabletopEnv(TabletopConfig())
+    del old
+    gc.collect()
+    obs = new.reset(0)
+    for cam in ref:
+        np.testing.assert_array_equal(obs.images[cam], ref[cam])
+    seg = new.render_segmentation()
+    for cam in ref_seg:
+        np.testing.assert_array_equal(seg[cam], ref_seg[cam])
+    new.close()

@@ -12,6 +12,7 @@ held-out scenes. What this can reach bounds what the VLM's shape answers can rea
 - `default`: the tiny VLM's towers at init (64x64, patch 8, width 64, 2 layers);
 - `patch4`: patch 4 (256 patches per image instead of 64);
 - `patch4_merge2`: patch 4, each 2x2 block merged before the projector (64 LM tokens, as `default`);
+- `merge2`: patch 8 with the 2x2 merger (on a 128x128 corpus: 256 patches, 64 LM tokens);
 - `wide`: width 128, 4 layers, 4 heads;
 - `shipped_frozen`: the shipped asset's towers and projector frozen, only the head trains (how much
   shape its vision side already carries).
@@ -33,6 +34,7 @@ ARMS: dict[str, tuple[dict, int]] = {
     "default": ({}, 1),
     "patch4": ({"patch_size": 4}, 1),
     "patch4_merge2": ({"patch_size": 4}, 2),
+    "merge2": ({}, 2),
     "wide": ({"hidden_size": 128, "intermediate_size": 256, "num_hidden_layers": 4, "num_attention_heads": 4}, 1),
     "shipped_frozen": ({}, 1),
 }

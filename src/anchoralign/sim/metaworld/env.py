@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from anchoralign.sim.perturbations.base import EpisodeSpec, Perturbation, SimContext, episode_rng
+from anchoralign.sim.rendering import close_renderer
 
 from .perturbations import MW_AXES, VALID_AXES, MWScene
 from .tasks import MT10, instruction
@@ -228,7 +229,7 @@ class MetaWorldEvalEnv:
             except Exception:
                 pass
         for r in self._renderers.values():
-            r.close()
+            close_renderer(r)
         for e in self._envs.values():
             e.close()
         self._envs.clear(), self._renderers.clear()

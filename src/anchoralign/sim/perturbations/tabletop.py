@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from ..rendering import close_renderer
 from .base import EpisodeSpec, Perturbation, SimContext, episode_rng
 
 BACKGROUND_GEOMS = (
@@ -69,10 +70,8 @@ class TabletopEvalEnv:
         env = self.base_env
         env.model.vis.quality.shadowsize = 512
         old = env._renderer
+        close_renderer(old)
         env._renderer = mujoco.Renderer(env.model, old.height, old.width)
-        # Closing the old OSMesa context would free state the new one uses (its frames turn to
-        # garbage); keep it alive, it is a few hundred kB.
-        self._first_renderer = old
 
     # ---- handles for the model hooks -----------------------------------------------------------
     def context(self) -> SimContext:
@@ -162,11 +161,6 @@ class TabletopEvalEnv:
                 pass
         self._active = None
         self.base_env.close()
-        # Close the first render context now, before any new env makes its own: an OSMesa context
-        # freed later (by the garbage collector) would corrupt the frames of contexts made after it.
-        if getattr(self, "_first_renderer", None) is not None:
-            self._first_renderer.close()
-            self._first_renderer = None
 
 
 def make_tabletop_env(**kw: Any) -> TabletopEvalEnv:

@@ -19,6 +19,7 @@ import mujoco
 import numpy as np
 from robosuite.utils.transform_utils import quat2axisangle  # LIBERO's state convention
 
+from ..rendering import close_renderer
 from .objects import HIDDEN_GROUP, VISIBLE_GROUP
 from .scene import PLATE_HALF_THICKNESS, PLATE_RADIUS, TABLE_TOP_Z, SceneSpec, sample_scene
 from .task import FRONT_CAMERA, WRIST_CAMERA, TabletopTask
@@ -148,10 +149,17 @@ class TabletopEnv:
         return self._observe(), success, done, {"step": self.t, "success": success}
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self._close_renderer()
         self.task.close()
+
+    def _close_renderer(self) -> None:
+        if getattr(self, "_renderer", None) is not None:
+            close_renderer(self._renderer)
+            self._renderer = None
+
+    def __del__(self) -> None:
+        # an env dropped without close() must not take a newer env's frames with it (sim/rendering.py)
+        self._close_renderer()
 
     # -- observation -------------------------------------------------------------------------
     def render(self) -> dict[str, np.ndarray]:
