@@ -29,6 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from anchoralign.benchmarks import parse_arms
+
 # arm -> (tower config overrides, projector_merge)
 ARMS: dict[str, tuple[dict, int]] = {
     "default": ({}, 1),
@@ -136,10 +138,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--train-scenes", type=int, default=2000)
     ap.add_argument("--eval-scenes", type=int, default=300)
     args = ap.parse_args(argv)
-    arms = args.arms.split(",")
-    bad = [a for a in arms if a not in ARMS]
-    if bad:
-        raise SystemExit(f"unknown arm(s) {bad}; choose from {list(ARMS)}")
+    arms = parse_arms(args.arms, ARMS)
     torch.set_num_threads(1)
     rows = [run_arm(a, args.corpus, args.steps, args.lr, args.batch, args.eval_every, args.train_scenes,
                     args.eval_scenes) for a in arms]

@@ -30,6 +30,8 @@ import time
 import torch
 import torch.nn.functional as F
 
+from anchoralign.benchmarks import parse_arms
+
 COLOURS = torch.tensor([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0, 0, 0], [1, 0, 1], [0, 1, 1], [.5, .25, 0]],
                        dtype=torch.float32)
 ARMS = ("solid", "patch_probe", "synthetic_patches", "frozen_vision", "frozen_towers", "trainable_towers",
@@ -109,10 +111,7 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--arms", default=",".join(ARMS))
     a = ap.parse_args(argv)
-    arms = [s for s in a.arms.split(",") if s]
-    bad = [s for s in arms if s not in ARMS]
-    if bad:
-        ap.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
+    arms = parse_arms(a.arms, ARMS)
     torch.set_num_threads(1)
     rows = [run_arm(arm, a.steps, a.spot, a.lr, a.batch, a.seed, a.vision_lr_scale) for arm in arms]
     print(f"### Vision needle: {a.spot}px spot, {a.steps} steps, batch {a.batch}, lr {a.lr} (chance 12.5%)\n")
