@@ -135,8 +135,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
     arms = parse_arms(args.arms, ARMS)
     torch.set_num_threads(1)
     train, held = _load_split(args.corpus, "train", patch_grid=GRID), _load_split(args.corpus, "heldout", patch_grid=GRID)
-    if train.images.shape[-1] % GRID:
-        raise SystemExit(f"corpus image size {train.images.shape[-1]} is not a multiple of the {GRID}x{GRID} patch grid")
     to_label_images(train)
     to_label_images(held)
     rows = [run_arm(a, train, held, args.steps, args.lr, args.scenes_per_batch, args.eval_every, args.eval_items,

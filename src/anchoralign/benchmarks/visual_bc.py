@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from anchoralign.data.schema import ACTION_DIM, CAMERAS, PROPRIO_DIM
+from anchoralign.models.heads.base import masked_mean
 from anchoralign.sim.tabletop.vocabulary import COLOURS, SHAPES
 
 
@@ -86,8 +87,7 @@ class FiLMCNNPolicy(nn.Module):
 
 def masked_l1(pred: torch.Tensor, batch) -> torch.Tensor:
     """The Bridge Attention head's L1: mean over the real (not padded) steps of the chunk."""
-    keep = (~batch.action_is_pad).float()[..., None]
-    return ((pred - batch.actions).abs() * keep).sum() / (keep.sum() * ACTION_DIM)
+    return masked_mean((pred - batch.actions).abs(), batch.action_is_pad)
 
 
 def make_datamodule(root: str | Path, batch_size: int, num_workers: int, seed: int):
