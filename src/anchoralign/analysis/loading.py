@@ -74,36 +74,44 @@ def _default_name(path: str) -> str:
 
 
 def load_model(name: str, path: str, device: str = "cpu") -> LoadedModel:
-    """A `.ckpt` or `export/` folder through the policy owner's loader (`load_rollout_policy`),
+    """A `.ckpt` or `export/` folder through the one policy loader (`models.artefact.load_policy`),
     plus the run's resolved config (for the pretrained reference VLM and the dataset)."""
-    from anchoralign.models.policy import load_rollout_policy
+    from omegaconf import OmegaConf
 
-    ro = load_rollout_policy(path, device=device)
-    cfg = read_run_config(path)
+    from anchoralign.models.artefact import load_policy
+    from anchoralign.models.rollout import VLARolloutPolicy
+
+    lp = load_policy(path, device=device)
+    ro = VLARolloutPolicy(lp.policy, lp.norm_stats, lp.meta, device=device, name=str(path))
+    cfg = OmegaConf.create(lp.run_config) if lp.run_config else None
     factory = _backbone_factory(cfg, device) if cfg is not None and cfg.get("backbone") is not None else None
     return LoadedModel(name=name, policy=ro.policy.eval(), norm_stats=ro.norm_stats, config=cfg,
-                       pretrained_backbone=factory, path=str(path), rollout=ro, meta=dict(getattr(ro, "meta", {}) or {}))
+                       pretrained_backbone=factory, path=str(path), rollout=ro, meta=dict(lp.meta))
 
 
 def read_run_config(path: str):
-    """The resolved run config stored with a checkpoint (`anchoralign` payload) or an export."""
+    """The resolved run config stored with a checkpoint (`anchoralign` payload) or an export
+    (read as data: a `.ckpt` through the weights-only unpickler, nothing instantiated)."""
     from omegaconf import OmegaConf
+
+    from anchoralign.models.artefact import CKPT_KEY, read_checkpoint
 
     p = Path(path).expanduser()
     if p.is_dir():
         f = p / "config.yaml"
         return OmegaConf.load(f) if f.is_file() else None
-    from anchoralign.training.module import CKPT_KEY
-
-    payload = torch.load(p, map_location="cpu", weights_only=False).get(CKPT_KEY) or {}
+    payload = read_checkpoint(p).get(CKPT_KEY) or {}
     return OmegaConf.create(payload["config"]) if payload.get("config") else None
 
 
 def _backbone_factory(cfg: Any, device: str) -> Callable[[], Any]:
+    """The pretrained VLM the run started from, through the loader's allowlisted builders (a config
+    read from a file never names what gets imported). Needs the pretrained weights where the config
+    points; `pretrained_reference` falls back to adapters-off when they are not on this machine."""
     def build():
-        from hydra.utils import instantiate
+        from anchoralign.models.artefact import build_backbone_from_run_config
 
-        return instantiate(cfg.backbone).eval().to(device)
+        return build_backbone_from_run_config(cfg.backbone).eval().to(device)
 
     return build
 
@@ -112,7 +120,17 @@ def pretrained_reference(model: LoadedModel):
     """The pretrained VLM for `model`: built from its config, else its own backbone with the
     LoRA adapters disabled (exact only when the adapters were never merged)."""
     if model.pretrained_backbone is not None:
-        return model.pretrained_backbone(), "pretrained"
+        from anchoralign.models.artefact import PolicyLoadError
+
+        try:
+            return model.pretrained_backbone(), "pretrained"
+        except (FileNotFoundError, PolicyLoadError) as e:
+            # A portable export analysed on a machine without the pretrained weights: its LoRA'd
+            # backbone with the adapters off is that VLM (exact while they were never merged).
+            import logging
+
+            logging.getLogger(__name__).warning("%s: pretrained VLM not buildable here (%s); using the policy's "
+                                                "backbone with its adapters disabled", model.name, e)
     return _AdaptersOff(model.backbone), "adapters_disabled"
 
 

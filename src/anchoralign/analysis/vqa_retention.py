@@ -151,13 +151,15 @@ def run_checkpoints(run: str) -> list[tuple[int, str]]:
     `last.ckpt` counts only when its step is not already a periodic checkpoint's."""
     from pathlib import Path
 
+    from anchoralign.models.artefact import checkpoint_step
+
     p = Path(run).expanduser()
     files = [p] if p.is_file() else sorted((p / "checkpoints").glob("*.ckpt")) if (p / "checkpoints").is_dir() else []
     if not files:
         raise FileNotFoundError(f"{run}: no checkpoints (expected a .ckpt or a run directory with checkpoints/*.ckpt)")
     steps: dict[int, str] = {}
     for f in files:
-        step = int(torch.load(f, map_location="cpu", weights_only=False).get("global_step", -1))
+        step = checkpoint_step(f)  # weights-only unpickling: a checkpoint cannot run code here
         if step not in steps or f.name != "last.ckpt":
             steps[step] = str(f)
     return sorted(steps.items())

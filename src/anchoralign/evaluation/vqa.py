@@ -236,8 +236,8 @@ def _accuracy_without(score: VQAScore, qtype: str) -> float | None:
 
 
 def load_backbone_for_vqa(ckpt: str | Path | None):
-    """The shipped tiny VLM (ckpt None), or a self-contained backbone folder (config.json +
-    model.safetensors + tokenizer/). Policy checkpoints: extract the backbone and call `evaluate_backbone`."""
+    """The shipped tiny VLM (ckpt None), a self-contained backbone folder (config.json +
+    model.safetensors + tokenizer/), or a policy's finetuned VLM (an export/ folder or a .ckpt)."""
     from anchoralign.models.backbones.tiny import load_tiny_vlm
 
     if ckpt in (None, "", "null", "tiny_vlm", "shipped"):
@@ -250,14 +250,13 @@ def load_backbone_for_vqa(ckpt: str | Path | None):
             from anchoralign.models.backbones.prismatic import PrismaticBackbone
 
             return PrismaticBackbone.from_pretrained(cand), str(cand)
-    try:  # a finetuned policy: its loader lives with the policy (models/policy)
-        from anchoralign.models.policy import load_policy_backbone  # type: ignore[attr-defined]
-    except ImportError as e:
-        raise ValueError(
-            f"ckpt={p} is not a backbone folder (config.json + model.safetensors) and no policy loader "
-            "(anchoralign.models.policy.load_policy_backbone) is available to extract one"
-        ) from e
-    return load_policy_backbone(p), str(p)
+    from anchoralign.models.artefact import is_policy_path, load_policy
+
+    if not is_policy_path(p):
+        raise ValueError(f"ckpt={p} is neither a backbone folder (config.json + model.safetensors + tokenizer/) nor a "
+                         "policy (an export/ folder or a Lightning .ckpt of a train.py run)")
+    # A finetuned policy through the one policy loader: its VLM as finetuned (LoRA adapters on).
+    return load_policy(p).policy.backbone.eval(), str(p)
 
 
 def evaluate_backbone(backbone, corpus: Any, out_dir: str | Path, split: str = "heldout", checkpoint: str = "",

@@ -1,36 +1,23 @@
-"""`export/`: what a trained policy needs to act anywhere, without Lightning.
+"""`export/`: what a trained policy needs to act anywhere, without Lightning or its pretrained weights.
 
-- `model.safetensors`: the policy's weights (backbone incl. LoRA, action queries, proprio
-  projector, action head, align head; the anchor teacher is not part of the policy);
-- `config.yaml`: the resolved run config (rebuilds the same modules);
-- `norm_stats.json`: q01/q99 bounds to normalise proprio and de-normalise actions;
-- `meta.json`: chunk size, action dim, cameras, image size, the eval crop.
-`anchoralign.models.policy.load_rollout_policy(export_dir)` loads it back.
+The layout, its typed specs and the one loader live in `anchoralign.models.artefact` (the models
+floor, so evaluation, analysis and the server read it without importing training);
+`anchoralign.models.artefact.load_policy(export_dir)` loads it back, and
+`anchoralign.models.policy.load_rollout_policy(export_dir)` wraps it for env rollouts.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-
-from omegaconf import OmegaConf
-from safetensors.torch import save_model
+from typing import Any, Mapping
 
 from anchoralign.data.normalize import NormStats
+from anchoralign.models.artefact import save_policy
 from anchoralign.models.policy import VLAPolicy
 
 
-def export_policy(policy: VLAPolicy, out_dir: str | Path, config: dict, norm_stats: NormStats | None,
-                  meta: dict | None = None) -> Path:
-    if norm_stats is None:
-        raise ValueError("cannot export a policy without normalisation stats (the DataModule computes them in setup())")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    # save_model handles tied weights (e.g. Qwen's tied embeddings / LM head), save_file does not.
-    save_model(policy, str(out / "model.safetensors"))
-    OmegaConf.save(OmegaConf.create(config), out / "config.yaml")
-    norm_stats.save(out / "norm_stats.json")
-    m = {"chunk_size": policy.chunk_size, "action_dim": int(policy.action_head.action_dim),
-         "num_action_queries": policy.num_action_queries, "finetune": policy.finetune, **(meta or {})}
-    (out / "meta.json").write_text(json.dumps(m, indent=2))
-    return out
+def export_policy(policy: VLAPolicy, out_dir: str | Path, config: Mapping[str, Any], norm_stats: NormStats | None,
+                  meta: Mapping[str, Any] | None = None, components: Mapping[str, Any] | None = None) -> Path:
+    """Write `out_dir` (see models/artefact.py); `components` are optional registered extras
+    (e.g. a FAST action tokenizer) saved beside the weights."""
+    return save_policy(policy, out_dir, config, norm_stats, meta, components)
