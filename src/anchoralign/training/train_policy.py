@@ -74,6 +74,13 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     t_start = time.perf_counter()
     out_dir = output_dir(cfg)
     out_dir.mkdir(parents=True, exist_ok=True)
+    from anchoralign.training.completion import config_digests, finished_metrics
+
+    if cfg.get("skip_if_done", False):  # a grid re-run (sweeps/paper.yaml): finished jobs are not redone
+        done = finished_metrics(out_dir, cfg)
+        if done is not None:
+            log.info("%s already holds a finished run of this config (metrics.json); skipping it", out_dir)
+            return done
     if cfg.get("num_threads"):
         torch.set_num_threads(int(cfg.num_threads))
     pl.seed_everything(int(cfg.get("seed", 0)), workers=True)
@@ -132,6 +139,7 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
         "time_s": {"data": round(t_data, 1), "train": round(t_train, 1)},
         "export_dir": str(export_dir),
         "checkpoint": str(Path(ckpt_cbs[0].dirpath) / "last.ckpt") if ckpt_cbs else None,
+        "config_digest": config_digests(cfg),  # lets a re-run recognise this finished run (training/completion.py)
     }
 
     for cb in callbacks:  # callbacks that keep a curve (VQARetention) put it into metrics.json
@@ -143,6 +151,14 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
         t0 = time.perf_counter()
         metrics["eval"] = evaluate_at_end(cfg, policy, module, export_dir, out_dir, loggers, int(trainer.global_step))
         metrics["time_s"]["eval"] = round(time.perf_counter() - t0, 1)
+    # --- after-training jobs: named `_target_` nodes (e.g. the paper grid's suites and analyses,
+    # sweeps/paper.yaml), each called with the run's paths; its returned dict goes into metrics.json.
+    for name, node in (cfg.get("after_train") or {}).items():
+        if isinstance(node, DictConfig) and "_target_" in node:
+            t0 = time.perf_counter()
+            metrics[str(name)] = instantiate(node, run_dir=str(out_dir), export_dir=str(export_dir),
+                                             seed=int(cfg.get("seed", 0)), _convert_="all")
+            metrics["time_s"][str(name)] = round(time.perf_counter() - t0, 1)
     metrics["time_s"]["total"] = round(time.perf_counter() - t_start, 1)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
     log.info("metrics: %s", json.dumps({k: metrics[k] for k in ("final", "time_s")}, default=str))
