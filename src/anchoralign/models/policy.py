@@ -10,6 +10,12 @@ Finetuning arms (`finetune`):
 - `full`: every backbone parameter trains except the LM head (if the LM head is tied to the
   input embeddings, those stay frozen too, so the LM head really is the pretrained one);
 - `frozen`: nothing in the backbone trains and it runs without a graph (VLA-Adapter [Frozen]).
+
+Knowledge Insulation (`insulate_action_head`, the Co-training + KI arm): the action head reads the
+backbone's states through a stop-gradient, so L_action trains the head and never the backbone; the
+backbone learns actions only as FAST tokens (`action_tokens` > 0 appends their rows to the LM
+vocabulary, models/action_tokens.py), predicted through the LM head in the same pass: the FAST
+inputs go after the action queries, which under causal attention never see them.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import torch
 from torch import nn
 
 from anchoralign.data.schema import ACTION_DIM, PROPRIO_DIM, Batch
+from anchoralign.models.action_tokens import ActionTokenRows
 from anchoralign.models.align_head import AlignHead
 from anchoralign.models.backbones.base import BackboneOutput, VLMBackbone
 from anchoralign.models.heads.base import ActionHead, HeadContext, HeadLoss
@@ -37,6 +44,7 @@ class PolicyOutput:
     h_pre: torch.Tensor  # [B, d] final-norm state at the last instruction token
     align_logits: torch.Tensor  # [B, |V|] W_lm · W_proj · h_pre
     action: HeadLoss | None  # L_action when targets were given
+    action_token_logits: torch.Tensor | None = None  # [B, E+1, V+n]: FAST token j scored at [:, j] (E FAST inputs given)
 
 
 def has_lora(module: nn.Module) -> bool:
@@ -53,6 +61,8 @@ class VLAPolicy(nn.Module):
         raw_features: str = "vision",
         proprio_dim: int = PROPRIO_DIM,
         use_proprio: bool = True,
+        insulate_action_head: bool = False,
+        action_tokens: int = 0,
     ):
         super().__init__()
         if finetune not in FINETUNE_MODES:
@@ -71,6 +81,10 @@ class VLAPolicy(nn.Module):
         if getattr(self.action_head, "action_dim", ACTION_DIM) != ACTION_DIM:
             raise ValueError(f"action head predicts {self.action_head.action_dim}-D actions; the project's actions are {ACTION_DIM}-D")
         self.align_head = AlignHead(d)
+        self.insulate_action_head = bool(insulate_action_head)
+        if int(action_tokens) < 0:
+            raise ValueError(f"policy.action_tokens must be >= 0 (0: no FAST rows), got {action_tokens}")
+        self.action_token_rows = ActionTokenRows(int(action_tokens), backbone.lm_head) if int(action_tokens) else None
         self._set_trainable()
 
     # --- construction ---------------------------------------------------------------------
@@ -118,9 +132,14 @@ class VLAPolicy(nn.Module):
         return self
 
     # --- forward --------------------------------------------------------------------------
-    def encode(self, images: torch.Tensor, instructions: Sequence[str], proprio: torch.Tensor) -> tuple[BackboneOutput, HeadContext, torch.Tensor]:
+    def encode(self, images: torch.Tensor, instructions: Sequence[str], proprio: torch.Tensor,
+               extra_embeds: torch.Tensor | None = None) -> tuple[BackboneOutput, HeadContext, torch.Tensor]:
+        """`extra_embeds` [B, E, d] go after the action queries (FAST inputs); the head never reads them."""
         B = images.shape[0]
         queries = self.action_queries.unsqueeze(0).expand(B, -1, -1)
+        E = 0 if extra_embeds is None else int(extra_embeds.shape[1])
+        if E:
+            queries = torch.cat([queries, extra_embeds.to(queries.dtype)], dim=1)
         if self.finetune == "frozen":
             with torch.no_grad():
                 out = self.backbone(images, instructions, appended_embeds=queries.detach())
@@ -129,8 +148,8 @@ class VLAPolicy(nn.Module):
         else:
             out = self.backbone(images, instructions, appended_embeds=queries)
         Q = self.num_action_queries
-        if out.num_appended != Q:
-            raise RuntimeError(f"backbone returned {out.num_appended} appended positions, expected {Q}")
+        if out.num_appended != Q + E:
+            raise RuntimeError(f"backbone returned {out.num_appended} appended positions, expected {Q + E}")
         if self.raw_features == "vision":
             # Every sample has the same number of vision positions; gather them in order.
             nv = int(out.vision_mask[0].sum())
@@ -143,20 +162,36 @@ class VLAPolicy(nn.Module):
             raw_mask = torch.gather(keep, 1, idx)
         gidx = idx.unsqueeze(-1).expand(-1, -1, self.hidden_size)
         raw = tuple(torch.gather(h, 1, gidx) for h in out.hidden_states)
-        qs = tuple(h[:, -Q:] for h in out.hidden_states)
+        T = out.final_hidden.shape[1]
+        qs = tuple(h[:, T - E - Q : T - E] for h in out.hidden_states)
+        tokens, tokens_mask = out.final_hidden[:, : T - E], out.attention_mask[:, : T - E].bool()
+        if self.insulate_action_head:  # KI's stop-gradient: L_action stops at the head
+            raw, qs, tokens = tuple(h.detach() for h in raw), tuple(h.detach() for h in qs), tokens.detach()
         p = self.proprio_projector(proprio.to(out.final_hidden.dtype)).unsqueeze(1)
         if not self.use_proprio:
             p = torch.zeros_like(p)
-        ctx = HeadContext(raw_states=raw, raw_mask=raw_mask, query_states=qs, tokens=out.final_hidden,
-                          tokens_mask=out.attention_mask.bool(), proprio=p)
+        ctx = HeadContext(raw_states=raw, raw_mask=raw_mask, query_states=qs, tokens=tokens,
+                          tokens_mask=tokens_mask, proprio=p)
         h_pre = out.final_hidden[torch.arange(B, device=images.device), out.last_text_index]
         return out, ctx, h_pre
 
-    def forward(self, batch: Batch) -> PolicyOutput:
-        out, ctx, h_pre = self.encode(batch.images, batch.instructions, batch.proprio)
+    def forward(self, batch: Batch, action_token_inputs: torch.Tensor | None = None) -> PolicyOutput:
+        """`action_token_inputs` [B, E] FAST ids (teacher forcing: the chunk's tokens but the last); their
+        logits come back for E + 1 targets, the first scored at the last action query."""
+        extra = None
+        if action_token_inputs is not None:
+            if self.action_token_rows is None:
+                raise ValueError("FAST token inputs given but the policy has no FAST rows: set policy.action_tokens")
+            extra = self.action_token_rows.embed(action_token_inputs)
+        out, ctx, h_pre = self.encode(batch.images, batch.instructions, batch.proprio, extra_embeds=extra)
         logits = self.align_head(h_pre, self.backbone.lm_head)
         act = self.action_head.loss(ctx, batch.actions, batch.action_is_pad) if batch.actions is not None else None
-        return PolicyOutput(backbone=out, head_context=ctx, h_pre=h_pre, align_logits=logits, action=act)
+        tok_logits = None
+        if extra is not None:
+            n = extra.shape[1] + 1
+            tok_logits = self.action_token_rows.logits(out.final_hidden[:, -n:], self.backbone.lm_head)
+        return PolicyOutput(backbone=out, head_context=ctx, h_pre=h_pre, align_logits=logits, action=act,
+                            action_token_logits=tok_logits)
 
     @torch.no_grad()
     def predict_actions(self, images: torch.Tensor, instructions: Sequence[str], proprio: torch.Tensor) -> torch.Tensor:

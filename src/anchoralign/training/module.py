@@ -1,6 +1,12 @@
 """The LightningModule: policy + frozen anchor + composed loss terms.
 
     L = L_action + λ_anchor · L_anchor + λ_align · L_align           (paper eq. 1)
+        [+ λ_vqa · L_vqa + λ_fast · L_FAST]                           (the co-training baselines)
+
+L_vqa (`+experiment=cotrain`): each training step draws a VQA batch (`CotrainVQA`) and adds the
+backbone's answer cross-entropy through the LM head. L_FAST (`+experiment=cotrain_ki`): the chunk's
+FAST tokens (data/fast_tokenizer.py) predicted through the LM head in the policy's own pass, while
+the action head reads the backbone through a stop-gradient (models/policy.py).
 
 Every term is logged separately (`train/loss_action`, `train/loss_anchor`, `train/loss_align`,
 `train/loss`) with the align accuracy and the labelled fraction; the same under `val/`. A term
@@ -19,9 +25,14 @@ from typing import Any
 import lightning as pl
 import torch
 
+import numpy as np
+
+from anchoralign.data.fast_tokenizer import FastTokenizer
 from anchoralign.data.normalize import NormStats
 from anchoralign.data.schema import Batch
+from anchoralign.data.vqa_cotrain import CotrainVQASource
 from anchoralign.models.policy import VLAPolicy
+from anchoralign.objectives.action_tokens import action_token_loss, token_targets
 from anchoralign.objectives.align import AlignObjective
 from anchoralign.objectives.anchor import ANCHOR_INPUTS, REDUCTIONS, AnchorTeacher, anchor_loss, resolve_layers
 from anchoralign.objectives.labels import check_tau
@@ -48,9 +59,11 @@ class ObjectiveConfig:
     anchor_input: str = "teacher_towers"
     label_space: str = "raw"  # raw | normalized: where the direction labels (and tau) are computed
     ablation: str = "none"
+    lambda_vqa: float = 0.0  # co-training: VQA answer cross-entropy (needs a `cotrain` corpus)
+    lambda_fast: float = 0.0  # Knowledge Insulation: FAST-token cross-entropy (needs policy.action_tokens)
 
     def __post_init__(self):
-        for name in ("lambda_anchor", "lambda_align"):
+        for name in ("lambda_anchor", "lambda_align", "lambda_vqa", "lambda_fast"):
             v = float(getattr(self, name))
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"objective.{name} must be a finite number >= 0 (got {v}); 0 switches the term off")
@@ -85,9 +98,27 @@ class OptimConfig:
         self.betas = tuple(float(b) for b in self.betas)
 
 
+@dataclass
+class CotrainVQA:
+    """The VQA side of co-training: where items come from and how many join each robot batch."""
+
+    source: CotrainVQASource
+    batch_size: int = 16  # the paper's VQA batch (robot batch 32)
+    seed: int = 0
+
+    def __post_init__(self):
+        if int(self.batch_size) < 1:
+            raise ValueError(f"cotrain.batch_size must be >= 1, got {self.batch_size}")
+
+    def batch_at(self, step: int):
+        # Seeded by the step, so a resumed run draws the same VQA batches as an uninterrupted one.
+        return self.source.sample(self.batch_size, np.random.default_rng([int(self.seed), int(step)]))
+
+
 class AnchorAlignModule(pl.LightningModule):
     def __init__(self, policy: VLAPolicy, objective: ObjectiveConfig, optim: OptimConfig,
-                 norm_stats: NormStats | None = None, config: dict | None = None, meta: dict | None = None):
+                 norm_stats: NormStats | None = None, config: dict | None = None, meta: dict | None = None,
+                 cotrain: CotrainVQA | None = None, fast_tokenizer: FastTokenizer | None = None):
         super().__init__()
         self.policy = policy
         self.objective = objective
@@ -104,6 +135,20 @@ class AnchorAlignModule(pl.LightningModule):
             mode = "adapters_disabled" if policy.finetune == "lora" else "frozen_copy"
             self.anchor = AnchorTeacher(policy.backbone, mode, objective.anchor_input)
         self.align = AlignObjective(policy.backbone.token_id, ablation=objective.ablation, tau=objective.tau)
+        if objective.lambda_vqa > 0 and cotrain is None:
+            raise ValueError("objective.lambda_vqa > 0 needs a VQA corpus: add a `cotrain` node (+experiment=cotrain)")
+        if objective.lambda_vqa > 0 and policy.finetune == "frozen":
+            raise ValueError("objective.lambda_vqa > 0 with policy.finetune=frozen: VQA co-training would train nothing")
+        self.cotrain = cotrain if objective.lambda_vqa > 0 else None
+        self.fast_tokenizer = fast_tokenizer
+        if objective.lambda_fast > 0:
+            rows = policy.action_token_rows
+            if fast_tokenizer is None or rows is None:
+                raise ValueError("objective.lambda_fast > 0 needs a fitted FAST tokenizer and policy.action_tokens > 0 "
+                                 "(+experiment=cotrain_ki sets both)")
+            if fast_tokenizer.vocab_size > rows.num_tokens:
+                raise ValueError(f"the FAST tokenizer has {fast_tokenizer.vocab_size} tokens but the policy only "
+                                 f"{rows.num_tokens} FAST rows: set policy.action_tokens >= fast.vocab_size")
 
     def label_actions(self, actions: torch.Tensor) -> torch.Tensor:
         """The batch's normalised action targets in the label space (see LABEL_SPACES)."""
@@ -116,10 +161,24 @@ class AnchorAlignModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ losses
     def compute_losses(self, batch: Batch) -> dict[str, torch.Tensor]:
-        out = self.policy(batch)
+        fast = None
+        if self.objective.lambda_fast > 0:
+            ids = self.fast_tokenizer.encode_batch(batch.actions.detach().float().cpu().numpy())
+            fast = token_targets(ids, self.policy.action_token_rows.lm_vocab, self.policy.backbone.end_id,
+                                 device=batch.actions.device)
+        out = self.policy(batch, action_token_inputs=None if fast is None else fast.inputs)
         L_action = out.action.loss
         terms = {"loss_action": L_action}
         total = L_action
+        if fast is not None:
+            tl = action_token_loss(out.action_token_logits, fast.targets)
+            terms.update(loss_fast=tl.loss, fast_acc=tl.accuracy, fast_tokens_per_chunk=tl.tokens_per_chunk)
+            total = total + self.objective.lambda_fast * tl.loss
+        if self.cotrain is not None and self.training:  # VQA joins training steps only (validation: robot data)
+            vb = self.cotrain.batch_at(self.global_step if self._trainer is not None else 0).to(batch.images.device)
+            L_vqa = self.policy.backbone.answer_loss(vb.images, vb.questions, vb.answers)
+            terms["loss_vqa"] = L_vqa
+            total = total + self.objective.lambda_vqa * L_vqa
         if self.anchor is not None:
             t = self.anchor.hidden_states(out.backbone, batch.images, batch.instructions)
             m = out.backbone.vision_mask | out.backbone.text_mask
@@ -195,9 +254,12 @@ class AnchorAlignModule(pl.LightningModule):
             "chunk_size": self.policy.chunk_size,
             "action_dim": int(self.policy.action_head.action_dim),
             "meta": self.meta,
+            "fast_tokenizer": None if self.fast_tokenizer is None else self.fast_tokenizer.to_dict(),
         }
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         payload = checkpoint.get(CKPT_KEY) or {}
         if payload.get("norm_stats") and self.norm_stats is None:
             self.norm_stats = NormStats.from_dict(payload["norm_stats"])
+        if payload.get("fast_tokenizer"):  # the tokenizer the run's FAST rows were trained with
+            self.fast_tokenizer = FastTokenizer.from_dict(payload["fast_tokenizer"])
