@@ -1,4 +1,5 @@
 # python eval.py ckpt=PATH benchmark=NAME [episodes=N] [workers=W] [replan_every=k]
+#        eval.py policy=ws://HOST:PORT benchmark=NAME   (a policy served by serve.py)
 #   ckpt: a Lightning .ckpt, an exported policy folder (run dir's export/), or expert | random
 #   benchmark: tabletop | tabletop_pro | tabletop_plus | tabletop_semantic | metaworld |
 #              libero | libero_pro | libero_plus | calvin | vqa
@@ -7,6 +8,8 @@ defaults:
   - _self_
 
 ckpt: ???
+policy: null            # ws://HOST:PORT: a policy served by serve.py (replaces ckpt; any benchmark), or a path as ckpt
+api_key: null           # for a server started with api_key=...
 episodes: null          # episodes per cell; null = the benchmark's episodes_per_cell
 workers: 1              # rollout processes (each builds its env and policy once)
 replan_every: null      # null = execute each predicted chunk open-loop; k = re-query every k steps

@@ -117,11 +117,15 @@ def check_checkpoint_path(ckpt: str) -> None:
 
 
 def make_factory(ckpt: Any, seed: int = 0, device: str = "cpu"):
-    """ckpt: "expert", "random", a path, a factory, or a policy instance."""
+    """ckpt: "expert", "random", a path, a ws:// URL of a policy server, a factory, or a policy instance."""
     if isinstance(ckpt, (ExpertFactory, RandomFactory, CheckpointFactory, InstanceFactory)):
         return ckpt
     if isinstance(ckpt, (str, Path)):
         s = str(ckpt)
+        if s.startswith(("ws://", "wss://")):  # a policy served by serve.py
+            from anchoralign.serving.client import RemotePolicyFactory
+
+            return RemotePolicyFactory(s)
         if s == "expert":
             return ExpertFactory()
         if s == "random":

@@ -40,8 +40,12 @@ def main(cfg: Any) -> Results | Any:
     runner = _custom_runner(bench_cfg)
     if runner is not None:  # e.g. benchmark=vqa: VQA retention (evaluation/vqa.py)
         return runner(cfg)
-    if OmegaConf.is_missing(cfg, "ckpt") or cfg.ckpt in (None, ""):
-        raise ValueError("eval.py needs ckpt=PATH (a Lightning .ckpt or an export folder) or ckpt=expert|random")
+    # policy= (a served policy's ws:// URL, or a path) takes the place of ckpt=.
+    target = cfg.get("policy") or (None if OmegaConf.is_missing(cfg, "ckpt") else cfg.ckpt)
+    if target in (None, ""):
+        raise ValueError("eval.py needs ckpt=PATH (a Lightning .ckpt or an export folder), ckpt=expert|random, "
+                         "or policy=ws://HOST:PORT (a policy served by serve.py)")
+    target = str(target)
 
     from .benchmarks import load_benchmark
     from .runner import evaluate
@@ -50,7 +54,14 @@ def main(cfg: Any) -> Results | Any:
 
     # Every input check before anything heavy is built: axes/levels/episodes, then the checkpoint.
     bench = load_benchmark(bench_cfg, cfg.get("episodes"))
-    make_factory(str(cfg.ckpt))
+    policy: Any = target
+    if target.startswith(("ws://", "wss://")):
+        from anchoralign.serving.client import RemotePolicyFactory
+
+        policy = RemotePolicyFactory(target, cfg.get("api_key"))  # each rollout worker connects itself
+        policy(None).close()  # reach the server (and pass its key check) before anything is built
+    else:
+        make_factory(target)
     run_dir = _run_dir(cfg)
     out_dir = run_dir / "eval" / bench.name
     writer = None
@@ -60,7 +71,7 @@ def main(cfg: Any) -> Results | Any:
         writer = SummaryWriter(str(run_dir / "tb"))
     try:
         res = evaluate(
-            str(cfg.ckpt),
+            policy,
             bench,
             episodes=cfg.get("episodes"),
             workers=int(cfg.get("workers", 1)),
