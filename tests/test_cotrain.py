@@ -252,3 +252,34 @@ def test_bad_vqa_corpus_fails_before_training_naming_the_file(case, dataset, vqa
     with pytest.raises((FileNotFoundError, ValueError), match=match):
         run_main(cfg)
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+@pytest.mark.parametrize("overrides,match", [
+    (["+objective.lambda_vqa=1.0"], "no `cotrain` node"),
+    (["+objective.lambda_fast=1.0"], "needs a `fast` node"),
+    (["+experiment=cotrain_ki", "policy.action_tokens=64"], "action_tokens=64, fast.vocab_size=256"),
+    (["+experiment=cotrain", "policy.finetune=frozen", "backbone.lora.enabled=false"], "VQA co-training would train nothing"),
+])
+def test_cotrain_config_errors_come_before_any_data(overrides, match, tmp_path):
+    from anchoralign.training.run import ConfigError
+
+    cfg = composed(small("/nonexistent/data", tmp_path, overrides))
+    with pytest.raises(ConfigError, match=match):
+        run_main(cfg)
+
+
+@pytest.mark.slow  # a train.py subprocess: ~50 s on the shared 2-core box (the in-process runs above are the quick tier)
+def test_cli_train_py_cotrain_ki_3_steps(vqa_corpus, tmp_path):
+    """The real entry point, as a user types it: python train.py +experiment=cotrain_ki trainer.max_steps=3."""
+    from _runs import metrics, run, tiny_train_args
+    from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+
+    data = tmp_path / "ds"
+    write_synthetic_dataset(data, n_episodes=3, image_size=64, lengths=(10, 14), codec="h264")
+    out = tmp_path / "run"
+    args = [a for a in tiny_train_args(data, steps=3) if not a.startswith("callbacks.model_checkpoint")]
+    run([REPO / "train.py", "+experiment=cotrain_ki", *args, "policy.num_action_queries=4",
+         f"cotrain.corpus={vqa_corpus}", "cotrain.batch_size=2", f"hydra.run.dir={out}"])
+    m = metrics(out)
+    assert m["global_step"] == 3 and m["experiment"] == ["cotrain_ki"]
+    assert (out / "export" / "fast_tokenizer" / "bpe_tokenizer.json").is_file()

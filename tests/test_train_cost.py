@@ -133,7 +133,8 @@ def test_two_step_run_writes_the_schema(tmp_path):
     assert data == json.loads(json.dumps(res))
     assert {"backbone", "batch_size", "steps", "floor_ratio", "arms"} <= set(data)
     assert data["backbone"] == "tiny_vlm" and data["batch_size"] == 2 and data["steps"] == 2
-    assert set(data["arms"]) == {"bc", "anchor_only", "align_only", "full"}
+    assert set(data["arms"]) == {"bc", "anchor_only", "align_only", "full", "cotrain", "cotrain_ki"}
+    assert data["vqa_batch"] == 1 and data["fast_tokens_per_chunk"] >= 1  # half the robot batch of 2
     keys = {"s_per_step_median", "ratio_vs_bc", "peak_mem_mb", "params_trainable", "params_frozen", "params_anchor"}
     for arm, a in data["arms"].items():
         assert keys <= set(a), arm

@@ -2,13 +2,22 @@
 
     python -m anchoralign.benchmarks.train_cost backbone=tiny_vlm steps=20 out=cost_tiny.json
     python -m anchoralign.benchmarks.train_cost backbone=qwen25_0_5b_shape steps=10 out=cost_05b.json
-    # more keys: warmup=2 batch_size=N threads=2 device=cpu|cuda seed=0 mem_steps=1, and any Hydra
-    # override of conf/train.yaml with a dot in it (policy.num_action_queries=64, backbone.image_size=112)
+    # more keys: warmup=2 batch_size=N threads=2 device=cpu|cuda seed=0 mem_steps=1 vqa_batch=N, and any
+    # Hydra override of conf/train.yaml with a dot in it (policy.num_action_queries=64, backbone.image_size=112)
 
 One policy is built from `conf/train.yaml` with `backbone=NAME`; each arm composes its experiment
-(`bc_baseline`, `anchor_only`, `align_only`, `anchor_align`) and gets its own `AnchorAlignModule`
-over that same policy, so the arms share the weights (timing does not depend on their values)
-and the optimizer built by `configure_optimizers`. A training step is what Lightning's automatic
+(`bc_baseline`, `anchor_only`, `align_only`, `anchor_align`, `cotrain`, `cotrain_ki`) and gets its own
+`AnchorAlignModule` over that same policy, so the arms share the weights (timing does not depend on
+their values) and the optimizer built by `configure_optimizers`. An arm whose experiment changes the
+`policy` node (`cotrain_ki`: the stop-gradient and the FAST rows) gets its own policy, built the same
+way with the same seed, and its own optimizer.
+
+The co-training arms (paper: "a full VQA forward and backward pass (with batch size 16) at every
+training step" beside a robot batch of 32) draw their VQA batch, `vqa_batch` items (default: half the
+robot batch, the paper's 16:32), from a synthetic LLaVA-style corpus through the real co-training
+source; `cotrain_ki` fits its FAST tokenizer on smooth synthetic chunks, the batch's kind (random-walk
+translations and rotations, a gripper held per chunk), so the FAST sequence has a realistic length
+(reported as `fast_tokens_per_chunk`; the embedded demos give ~15 at vocab 256). A training step is what Lightning's automatic
 optimisation does: zero_grad, `compute_losses(batch)["loss"]`, backward, gradient clipping
 (`trainer.gradient_clip_val`), optimizer step. On CUDA it runs under bf16 autocast (the
 `trainer=gpu` precision), so the teacher runs in bf16 too.
@@ -49,11 +58,14 @@ from typing import Any
 
 import torch
 
-ARMS = ("bc", "anchor_only", "align_only", "full")
-EXPERIMENTS = {"bc": "bc_baseline", "anchor_only": "anchor_only", "align_only": "align_only", "full": "anchor_align"}
+ARMS = ("bc", "anchor_only", "align_only", "full", "cotrain", "cotrain_ki")
+EXPERIMENTS = {"bc": "bc_baseline", "anchor_only": "anchor_only", "align_only": "align_only", "full": "anchor_align",
+               "cotrain": "cotrain", "cotrain_ki": "cotrain_ki"}
 CONF_DIR = Path(__file__).resolve().parents[3] / "conf"
 INSTRUCTION = "put the red mug on the green plate"
 PAPER_RATIO = 1.28
+PAPER_RATIO_KI = 1.95  # Co-training + KI: 2.50 vs 1.28 s/it ("+95%", appendix table "Training cost")
+VQA_QUESTION, VQA_ANSWER = "what colour is the mug on the left of the plate ?", "red"
 
 
 @dataclass(frozen=True)
@@ -74,7 +86,7 @@ PRESETS = {
 }
 
 KNOWN = {"backbone": "tiny_vlm", "steps": "10", "warmup": "2", "out": None, "batch_size": None, "threads": "2",
-         "device": "cpu", "seed": "0", "mem_steps": "1"}
+         "device": "cpu", "seed": "0", "mem_steps": "1", "vqa_batch": None}
 
 
 # --- arguments -------------------------------------------------------------------------------------
@@ -99,8 +111,9 @@ def parse_args(argv: list[str]) -> tuple[dict[str, Any], list[str]]:
             raise SystemExit(f"{k} must be an integer, got {opts[k]!r}") from None
     if opts["steps"] < 1:
         raise SystemExit(f"steps must be >= 1, got {opts['steps']}")
-    if opts["batch_size"] is not None:
-        opts["batch_size"] = int(opts["batch_size"])
+    for k in ("batch_size", "vqa_batch"):
+        if opts[k] is not None:
+            opts[k] = int(opts[k])
     if opts["device"] not in ("cpu", "cuda"):
         raise SystemExit(f"device must be cpu or cuda, got {opts['device']!r}")
     if opts["device"] == "cuda" and not torch.cuda.is_available():
@@ -204,31 +217,91 @@ def compose_arm(backbone: str, arm: str, overrides: list[str]):
         return compose("train", overrides=[f"backbone={backbone}", f"+experiment={EXPERIMENTS[arm]}", *overrides])
 
 
-def build_arms(backbone: str, overrides: list[str]):
-    """(policy, {arm: AnchorAlignModule}, optimizer, composed configs) for one shared policy."""
+def smooth_chunks(n: int, K: int, seed: int = 0):
+    """[n, K, 7] normalised chunks shaped like demos: random-walk arm deltas, a gripper held per chunk."""
+    import numpy as np
+
+    from anchoralign.data.schema import ACTION_DIM
+
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-0.6, 0.6, (n, 1, ACTION_DIM - 1)) + rng.normal(0, 0.05, (n, K, ACTION_DIM - 1)).cumsum(1)
+    grip = np.repeat((rng.random((n, 1, 1)) > 0.5).astype(float), K, axis=1)
+    return np.concatenate([np.clip(x, -1, 1), grip], axis=2)
+
+
+def synthetic_vqa(folder: Path, num_cameras: int, image_size: int):
+    """A 16-item LLaVA-style corpus of random images through the real co-training source."""
+    import numpy as np
+    from PIL import Image
+
+    from anchoralign.data.vqa_cotrain import CotrainVQASource
+
+    rng = np.random.default_rng(0)
+    recs = []
+    for i in range(16):
+        Image.fromarray(rng.integers(0, 256, (image_size, image_size, 3), dtype=np.uint8)).save(folder / f"{i}.png")
+        recs.append({"image": f"{i}.png", "conversations": [{"from": "human", "value": f"<image>\n{VQA_QUESTION}"},
+                                                             {"from": "gpt", "value": VQA_ANSWER}]})
+    (folder / "vqa.json").write_text(json.dumps(recs))
+    return CotrainVQASource(folder / "vqa.json", num_cameras=num_cameras, image_size=image_size)
+
+
+def build_arms(backbone: str, overrides: list[str], vqa_batch: int = 4, seed: int = 0):
+    """(BC's policy, {arm: AnchorAlignModule}, BC's optimizer, composed configs); arms share BC's policy
+    unless their experiment changes the `policy` node (module.policy is then their own)."""
+    import tempfile
+
     from omegaconf import OmegaConf
 
+    from anchoralign.data.fast_tokenizer import FastTokenizer
     from anchoralign.models.policy import build_policy
-    from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
+    from anchoralign.training.module import AnchorAlignModule, CotrainVQA, ObjectiveConfig, OptimConfig
 
     if not (CONF_DIR / "backbone" / f"{backbone}.yaml").exists():
         names = sorted(p.stem for p in (CONF_DIR / "backbone").glob("*.yaml"))
         raise SystemExit(f"no backbone config {backbone!r} in {CONF_DIR / 'backbone'}; choose one of {names}")
     cfgs = {arm: compose_arm(backbone, arm, overrides) for arm in ARMS}
     ref = cfgs["bc"]
-    for arm, cfg in cfgs.items():  # the arms may differ in their objective only
-        for node in ("backbone", "action_head", "policy", "optim"):
+    for arm, cfg in cfgs.items():  # the arms may differ in their objective (and, with their own policy, its node)
+        for node in ("backbone", "action_head", "optim"):
             if OmegaConf.to_container(cfg[node], resolve=True) != OmegaConf.to_container(ref[node], resolve=True):
-                raise ValueError(f"experiment {EXPERIMENTS[arm]} changes `{node}`; the arms must share the policy")
-    policy = build_policy(ref)
+                raise ValueError(f"experiment {EXPERIMENTS[arm]} changes `{node}`; the arms must share the model")
+    policies: dict[str, Any] = {}
+
+    def policy_of(cfg):
+        key = json.dumps(OmegaConf.to_container(cfg.policy, resolve=True), sort_keys=True)
+        if key not in policies:
+            torch.manual_seed(seed)
+            policies[key] = build_policy(cfg)
+        return policies[key]
+
+    policy = policy_of(ref)
     stats = synthetic_norm_stats()
     modules = {}
-    for arm, cfg in cfgs.items():
-        obj = ObjectiveConfig(**OmegaConf.to_container(cfg.objective, resolve=True), ablation=str(cfg.ablation.name))
-        optim = OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
-        modules[arm] = AnchorAlignModule(policy, obj, optim, norm_stats=stats)
+    with tempfile.TemporaryDirectory() as tmp:
+        for arm, cfg in cfgs.items():
+            obj = ObjectiveConfig(**OmegaConf.to_container(cfg.objective, resolve=True), ablation=str(cfg.ablation.name))
+            optim = OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
+            pol = policy_of(cfg)
+            cotrain = fast = None
+            if obj.lambda_vqa > 0:
+                size = int(getattr(getattr(pol.backbone, "config", None), "image_size", 64))
+                cotrain = CotrainVQA(synthetic_vqa(Path(tmp), pol.backbone.num_cameras, size), batch_size=vqa_batch, seed=seed)
+            if obj.lambda_fast > 0:
+                fast = FastTokenizer.fit(smooth_chunks(2000, pol.chunk_size, seed), scale=float(cfg.fast.scale),
+                                         vocab_size=int(cfg.fast.vocab_size))
+            modules[arm] = AnchorAlignModule(pol, obj, optim, norm_stats=stats, cotrain=cotrain, fast_tokenizer=fast)
     opt = modules["bc"].configure_optimizers()["optimizer"]
     return policy, modules, opt, cfgs
+
+
+def arm_optimizers(policy, modules, opt) -> dict[str, Any]:
+    """BC's optimizer for the arms on BC's policy; one per other policy (built by that arm's module)."""
+    own: dict[int, Any] = {id(policy): opt}
+    for m in modules.values():
+        if id(m.policy) not in own:
+            own[id(m.policy)] = m.configure_optimizers()["optimizer"]
+    return {arm: own[id(m.policy)] for arm, m in modules.items()}
 
 
 def synthetic_norm_stats():
@@ -243,14 +316,15 @@ def synthetic_norm_stats():
 
 
 def synthetic_batch(policy, batch_size: int, device: str, seed: int = 0):
-    from anchoralign.data.schema import ACTION_DIM, PROPRIO_DIM, Batch
+    from anchoralign.data.schema import PROPRIO_DIM, Batch
 
     g = torch.Generator().manual_seed(seed)
     bb = policy.backbone
     size = int(getattr(getattr(bb, "config", None), "image_size", 64))
     K = policy.chunk_size
-    actions = torch.rand(batch_size, K, ACTION_DIM, generator=g) * 2 - 1
-    actions[..., -1] = (actions[..., -1] > 0).float()  # gripper in {0, 1}
+    # demo-like chunks (smooth_chunks): what FAST compresses as it would real ones; the other arms'
+    # timing does not depend on the values
+    actions = torch.as_tensor(smooth_chunks(batch_size, K, seed + 1), dtype=torch.float32)
     return Batch(
         images=torch.rand(batch_size, bb.num_cameras, 3, size, size, generator=g),
         instructions=[INSTRUCTION] * batch_size,  # one length: no padding
@@ -263,6 +337,7 @@ def synthetic_batch(policy, batch_size: int, device: str, seed: int = 0):
 
 
 def param_counts(policy, module) -> dict[str, int]:
+    policy = module.policy  # the arm's own (cotrain_ki: + the FAST rows)
     trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
     frozen = sum(p.numel() for p in policy.parameters() if not p.requires_grad)
     anchor = sum(p.numel() for p in module.anchor.parameters()) if module.anchor is not None else 0
@@ -307,12 +382,17 @@ def measure(opts: dict[str, Any], overrides: list[str], progress: bool = True) -
     keys = {o.split("=", 1)[0] for o in overrides}
     overrides = [o for o in preset.overrides if o.split("=", 1)[0] not in keys] + overrides
     load_before = os.getloadavg()
-    policy, modules, opt, cfgs = build_arms(backbone, overrides)
-    policy.to(device).train()
-    B = opts["batch_size"] or preset.batch_size or int(cfgs["bc"].data.batch_size)
+    B = opts["batch_size"] or preset.batch_size or int(compose_arm(backbone, "bc", overrides).data.batch_size)
+    vqa_batch = opts.get("vqa_batch") or max(1, round(B * 16 / 32))  # the paper's VQA 16 : robot 32
+    policy, modules, opt, cfgs = build_arms(backbone, overrides, vqa_batch=vqa_batch, seed=opts["seed"])
+    for m in modules.values():
+        m.policy.to(device).train()
+    optimizers = arm_optimizers(policy, modules, opt)
     batch = synthetic_batch(policy, B, device, opts["seed"])
     clip = cfgs["bc"].trainer.get("gradient_clip_val")
-    steps = {arm: make_step(modules[arm], opt, batch, clip, device) for arm in ARMS}
+    steps = {arm: make_step(modules[arm], optimizers[arm], batch, clip, device) for arm in ARMS}
+    ki = modules["cotrain_ki"]
+    fast_tokens = sum(map(len, ki.fast_tokenizer.encode_batch(batch.actions.cpu().numpy()))) / B
 
     # Sequence lengths of this batch (one sample, no appended positions: T = P).
     with torch.no_grad():
@@ -375,6 +455,9 @@ def measure(opts: dict[str, Any], overrides: list[str], progress: bool = True) -
     result = {
         "backbone": backbone,
         "batch_size": B,
+        "vqa_batch": vqa_batch,
+        "fast_tokens_per_chunk": fast_tokens,
+        "fast_vocab": ki.fast_tokenizer.vocab_size,
         "steps": opts["steps"],
         "floor_ratio": floor,
         "anchor_input": anchor_input,
@@ -449,6 +532,11 @@ def markdown(res: dict[str, Any]) -> str:
     f = res["flops"]
     lines += [
         "",
+        f"- co-training arms: a VQA batch of {res.get('vqa_batch')} beside the robot batch of {res['batch_size']}; "
+        f"cotrain_ki adds {res.get('fast_tokens_per_chunk', 0):.1f} FAST tokens per chunk (vocabulary "
+        f"{res.get('fast_vocab')}); cotrain_ki vs BC **{res['arms']['cotrain_ki']['ratio_vs_bc']:.3f}×** "
+        f"(paired {res['arms']['cotrain_ki']['ratio_vs_bc_paired']:.3f}×) against the paper's {PAPER_RATIO_KI}× (+95 %); "
+        f"cotrain {res['arms']['cotrain']['ratio_vs_bc']:.3f}×; full {full:.3f}×",
         f"- floor (analytic): **{res['floor_ratio']:.3f}×** = 1 + {f['anchor'] / 1e9:.2f} GFLOP (teacher "
         f"{'towers + projector + ' if res.get('anchor_input') == 'teacher_towers' else ''}decoder forward "
         f"over {seq['prefix']} vision+text positions) / {f['bc_step'] / 1e9:.2f} GFLOP (BC step: "

@@ -127,7 +127,7 @@ class CotrainVQASource:
             if key not in paths:
                 try:
                     with Image.open(img_path) as im:
-                        arr = np.asarray(im.convert("RGB"))
+                        arr = np.array(im.convert("RGB"))  # a writable copy (torch.from_numpy downstream)
                 except (OSError, ValueError) as e:
                     raise ValueError(f"{self.path}: record {n}: image {img_path} does not open ({e})") from e
                 paths[key] = len(paths)

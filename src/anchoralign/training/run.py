@@ -85,6 +85,18 @@ def validate_policy_config(cfg: DictConfig) -> None:
     if "oft_mlp" in target and int(pol.get("num_action_queries", 16)) < int(k_head):
         raise ConfigError(f"action_head=oft_mlp decodes one action per query: policy.num_action_queries "
                           f"({pol.get('num_action_queries')}) must be >= action_head.chunk_size ({k_head})")
+    # co-training arms (+experiment=cotrain | cotrain_ki): what they need is in the config
+    if float(obj.get("lambda_vqa", 0)) > 0:
+        if _get(cfg, "cotrain") is None:
+            raise ConfigError("objective.lambda_vqa > 0 but the config has no `cotrain` node (the VQA corpus): "
+                              "use +experiment=cotrain")
+        if ft == "frozen":
+            raise ConfigError("objective.lambda_vqa > 0 with policy.finetune=frozen: VQA co-training would train nothing")
+    if float(obj.get("lambda_fast", 0)) > 0:
+        rows, vocab = int(pol.get("action_tokens", 0) or 0), _get(cfg, "fast.vocab_size")
+        if vocab is None or rows < int(vocab):
+            raise ConfigError(f"objective.lambda_fast > 0 needs a `fast` node and policy.action_tokens >= fast.vocab_size "
+                              f"(got action_tokens={rows}, fast.vocab_size={vocab}); use +experiment=cotrain_ki")
     # trainer
     ms = _get(cfg, "trainer.max_steps")
     if ms is None or int(ms) < 1:

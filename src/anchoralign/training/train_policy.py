@@ -105,7 +105,13 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     objective = ObjectiveConfig(**OmegaConf.to_container(cfg.objective, resolve=True), ablation=str(cfg.ablation.name))
     optim = OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
     meta = {**_meta(datamodule, sample.images), "label_space": objective.label_space}
-    module = AnchorAlignModule(policy, objective, optim, norm_stats=datamodule.norm_stats, config=resolved, meta=meta)
+    from anchoralign.training.cotrain import build_cotrain, fit_fast_tokenizer
+
+    # the co-training arms' inputs, built (and checked) before any training step
+    cotrain = build_cotrain(cfg, policy.backbone.num_cameras, int(sample.images.shape[-1]))
+    fast_tokenizer = fit_fast_tokenizer(cfg, datamodule)
+    module = AnchorAlignModule(policy, objective, optim, norm_stats=datamodule.norm_stats, config=resolved, meta=meta,
+                               cotrain=cotrain, fast_tokenizer=fast_tokenizer)
     n_train = sum(p.numel() for p in policy.trainable_parameters())
     n_total = sum(p.numel() for p in policy.parameters())
     log.info("policy: %.2fM parameters, %.2fM trainable (%s); head %s; objective %s",
@@ -128,7 +134,9 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
         trainer.save_checkpoint(str(Path(ckpt_cbs[0].dirpath) / "last.ckpt"))
 
     # --- export ---------------------------------------------------------------------------
-    export_dir = export_policy(policy, out_dir / "export", resolved, datamodule.norm_stats, meta)
+    # the fitted FAST tokenizer (a resumed run: the checkpoint's) goes beside the weights, export/fast_tokenizer/
+    extras = {"fast_tokenizer": module.fast_tokenizer} if module.fast_tokenizer is not None else None
+    export_dir = export_policy(policy, out_dir / "export", resolved, datamodule.norm_stats, meta, components=extras)
 
     metrics: dict[str, Any] = {
         "task": "policy",
