@@ -191,6 +191,7 @@ def test_export_layout_and_errors(tiny_export, tmp_path):
     src, policy, _ = tiny_export
     assert sorted(p.name for p in src.iterdir()) == ["backbone", "config.yaml", "model.safetensors", "norm_stats.json",
                                                      "policy.json", "processor.json"]
+    assert load_policy(src.parent).source == str(src)  # a run directory: its export/
     lp = load_policy(src)
     assert lp.kind == "export" and lp.processor.cameras == ["front", "wrist"] and lp.processor.crop_area == 0.9
     assert lp.processor.chunk_size == 8 and lp.spec.head.name == "bridge_attention"

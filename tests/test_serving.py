@@ -216,3 +216,14 @@ def test_served_rollout_frames_equal_in_process(server, rollout):
     assert a.record.error is None and b.record.error is None
     assert a.frames.shape == b.frames.shape and a.frames.shape[0] == 21
     assert np.array_equal(a.frames, b.frames) and a.record.alignment == b.record.alignment
+
+
+@pytest.mark.slow
+def test_serving_benchmark_runs_and_drops_nothing(export):
+    """The benchmark end to end (server process + client threads): every reply back, equal to in-process."""
+    from anchoralign.benchmarks.serving import main
+
+    rows = main(["--policy", str(export), "--clients", "1,2", "--requests", "3"])
+    assert [r["clients"] for r in rows] == [1, 2]
+    assert all(r["dropped"] == 0 and r["max_abs_diff"] == 0.0 and r["throughput"] > 0 for r in rows)
+    assert all(r["p99_ms"] >= r["p50_ms"] > 0 for r in rows)

@@ -35,7 +35,9 @@ Components (the hook for optional extras such as issue 19's FAST action tokenize
   `training.export.export_policy(..., components=...)`); it is written to ``export/fast_tokenizer/``
   and listed in policy.json;
 - loading gives it back as ``load_policy(path).components["fast_tokenizer"]``. An export listing a
-  component this install has not registered fails to load, naming it.
+  component this install has not registered fails to load, naming it. From a `.ckpt`, a registered
+  component stored in the module's payload under its name as a plain dict is rebuilt with the
+  class's `from_dict` (training/module.py stores the FAST tokenizer so).
 """
 
 from __future__ import annotations
@@ -437,8 +439,24 @@ def _load_ckpt(p: Path) -> LoadedPolicy:
     meta = dict(payload.get("meta") or {})
     step = ckpt.get("global_step")
     return LoadedPolicy(policy.eval(), NormStats.from_dict(payload["norm_stats"]), _processor_from_meta(policy, meta),
-                        str(p), "checkpoint", None, _plain(payload.get("config")), {},
+                        str(p), "checkpoint", None, _plain(payload.get("config")), _payload_components(payload),
                         int(step) if isinstance(step, int) else None)
+
+
+def _payload_components(payload: Mapping[str, Any]) -> dict[str, Any]:
+    """Registered components the module stored in a .ckpt payload as plain dicts (`from_dict`)."""
+    out = {}
+    for name, target in COMPONENTS.items():
+        d = payload.get(name)
+        if not isinstance(d, dict):
+            continue
+        if isinstance(target, str):
+            mod, _, cls = target.partition(":")
+            target = getattr(importlib.import_module(mod), cls)
+        from_dict = _method(target, "from_dict")
+        if from_dict is not None:
+            out[name] = from_dict(d)
+    return out
 
 
 def _load_legacy_export(p: Path) -> LoadedPolicy:
@@ -454,18 +472,23 @@ def _load_legacy_export(p: Path) -> LoadedPolicy:
 
 
 def is_policy_path(path: str | Path) -> bool:
-    """A `.ckpt` file or a folder holding a policy export (either layout)."""
+    """A `.ckpt` file, a folder holding a policy export (either layout), or a run dir with export/."""
     p = Path(path).expanduser()
     if p.is_file():
         return p.suffix == ".ckpt"
+    if p.is_dir() and not (p / WEIGHTS_FILE).exists() and (p / "export").is_dir():
+        p = p / "export"
     return p.is_dir() and (p / WEIGHTS_FILE).is_file() and ((p / POLICY_FILE).is_file() or (p / "meta.json").is_file())
 
 
 def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:
-    """The one loader: an export folder (portable), a legacy export, or a Lightning `.ckpt`."""
+    """The one loader: an export folder (portable), a legacy export, a run directory (its export/),
+    or a Lightning `.ckpt`."""
     p = Path(path).expanduser()
     if not p.exists():
         raise PolicyLoadError(f"{p} does not exist: pass an export/ folder of a train.py run or a Lightning .ckpt")
+    if p.is_dir() and not (p / WEIGHTS_FILE).exists() and (p / "export" / WEIGHTS_FILE).is_file():
+        p = p / "export"  # a run directory: its export is the default input
     if p.is_dir():
         if (p / POLICY_FILE).is_file():
             missing = [f for f in EXPORT_FILES if not (p / f).is_file()]
