@@ -66,6 +66,9 @@ def test_wire_format_is_openpis():
     assert np.array_equal(back["x"], a) and back["x"].dtype == np.float32 and back["s"] == 3
     with pytest.raises(wire.WireError, match="refused"):
         wire.unpackb(msgpack.packb({"x": {b"__ndarray__": True, b"data": b"", b"dtype": "|O", b"shape": [0]}}))
+    huge = {b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "<f8", b"shape": [2 ** 62, 4]}  # wraps in int64
+    with pytest.raises(wire.WireError, match="needs 147573952589676412928 bytes"):
+        wire.unpackb(msgpack.packb({"x": huge}))
     with pytest.raises(wire.WireError, match="needs 24 bytes, the frame has 4"):
         wire.unpackb(msgpack.packb({"x": {b"__ndarray__": True, b"data": b"abcd", b"dtype": "<f4", b"shape": [2, 3]}}))
 

@@ -14,6 +14,7 @@ are how numpy formats smuggle pickles), the byte count must match shape x itemsi
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -58,7 +59,7 @@ def _unpack(obj: dict) -> Any:
             raise WireError(f"array shape {shape!r} must be a list of at most {MAX_NDIM} non-negative ints")
         if not isinstance(data, bytes):
             raise WireError(f"array data must be bytes, got {type(data).__name__}")
-        n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+        n = math.prod(shape) * dt.itemsize  # Python ints: a crafted shape cannot overflow into a match
         if n != len(data):
             raise WireError(f"array of shape {list(shape)} and dtype {dt} needs {n} bytes, the frame has {len(data)}")
         return np.frombuffer(data, dtype=dt).reshape(shape)
