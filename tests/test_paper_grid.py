@@ -15,7 +15,7 @@ from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
-from _runs import REPO, run, tiny_dataset  # noqa: F401
+from _runs import REPO, run
 from anchoralign.analysis.aggregate import Stat, aggregate
 from anchoralign.analysis.claims import (ARM_LABELS, DOES_NOT_HOLD, HOLDS, NOT_MEASURED, NOT_SHOWN, PAPER_CLAIMS,
                                          Claim, judge)
@@ -210,6 +210,36 @@ def test_rollout_alignment_pearson(tmp_path: Path) -> None:
     assert r["pearson_r"] == pytest.approx(expect)
 
 
+def test_evaluation_steps_are_cached_with_their_parameters(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A re-run (requeued job, the grid command again) redoes only steps whose parameters changed
+    or whose output is gone; the rollouts are faked, the cache logic is the real one."""
+    import anchoralign.evaluation.runner as runner
+
+    calls: list[tuple[str, int]] = []
+
+    def fake_evaluate(policy, benchmark, episodes=None, out_dir=None, **_):
+        calls.append((benchmark, episodes))
+        cells = [Cell("s", "clean", 0, 0.5, episodes, successes=episodes // 2, mean_steps=10.0)]
+        res = Results(benchmark, str(policy), episodes, cells, {"pooled": 0.5, "episodes": episodes}, wall_s=1.0)
+        res.save(out_dir)
+        return res
+
+    monkeypatch.setattr(runner, "evaluate", fake_evaluate)
+    from anchoralign.analysis.paper_run import evaluate_run
+
+    kw = dict(run_dir=str(tmp_path), export_dir=str(tmp_path / "export"), analyses={})
+    out = evaluate_run(benchmarks={"tabletop": 4, "tabletop_pro": 2}, **kw)
+    assert calls == [("tabletop", 4), ("tabletop_pro", 2)]
+    assert out["rollouts"]["tabletop"] == {"episodes": 4, "env_steps": 40, "success": 0.5, "wall_s": 1.0}
+    evaluate_run(benchmarks={"tabletop": 4, "tabletop_pro": 2}, **kw)  # everything done: nothing runs
+    assert len(calls) == 2
+    evaluate_run(benchmarks={"tabletop": 4, "tabletop_pro": 3}, **kw)  # a changed count: that suite only
+    assert calls[2:] == [("tabletop_pro", 3)]
+    (tmp_path / "eval" / "tabletop" / "results.json").unlink()  # an output lost: redone
+    evaluate_run(benchmarks={"tabletop": 4, "tabletop_pro": 3}, **kw)
+    assert calls[3:] == [("tabletop", 4)]
+
+
 # ----------------------------------------------------------------------------- finished runs
 def test_finished_run_detection(tmp_path: Path) -> None:
     cfg = {"seed": 0, "trainer": {"max_steps": 5}, "after_train": {"paper": {"benchmarks": {"tabletop": 2}}},
@@ -230,14 +260,24 @@ def test_finished_run_detection(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- slow: end to end
+@pytest.fixture(scope="module")
+def grid_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """8 synthetic episodes: the probes split episodes three ways, so 4 are too few."""
+    from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+
+    root = tmp_path_factory.mktemp("grid_lerobot") / "ds"
+    write_synthetic_dataset(root, n_episodes=8, image_size=64, lengths=(16, 20), seed=2)
+    return root
+
+
 @pytest.mark.slow
-def test_two_arm_two_seed_paper_grid_end_to_end(tmp_path: Path, tiny_dataset: Path) -> None:  # noqa: F811
+def test_two_arm_two_seed_paper_grid_end_to_end(tmp_path: Path, grid_dataset: Path) -> None:
     """`train.py -m +sweep=paper` narrowed to 2 arms x 2 seeds at 4 steps, every suite at 1 episode per cell
     and a 5-step horizon; then the report; then the same command again skips all four runs."""
     sweep = tmp_path / "grid"
     vqa = tmp_path / "vqa"
     args = ["train.py", "-m", "+sweep=paper", "+experiment=bc_baseline,anchor_align", "seed=0,1",
-            f"hydra.sweep.dir={sweep}", f"data.root={tiny_dataset}", "data.collect=null", "data.batch_size=2",
+            f"hydra.sweep.dir={sweep}", f"data.root={grid_dataset}", "data.collect=null", "data.batch_size=2",
             "data.num_workers=0", "data.val_num_workers=0", "backbone.pretrained=false", "logger=none",
             "callbacks.progress_bar=null", "trainer.max_steps=4", "trainer.limit_val_batches=0",
             "callbacks.model_checkpoint.every_n_train_steps=2", "num_threads=1", "data.seed=${seed}",
@@ -246,7 +286,7 @@ def test_two_arm_two_seed_paper_grid_end_to_end(tmp_path: Path, tiny_dataset: Pa
             "callbacks.vqa_retention.scorer_kwargs.generate_scenes=12",
             "after_train.paper.benchmarks={tabletop: 1, tabletop_pro: 1, tabletop_plus: 1, tabletop_semantic: 1}",
             "after_train.paper.max_steps=5", "after_train.paper.workers=1",
-            "after_train.paper.analyses.cka.max_episodes=2", "after_train.paper.analyses.probes.max_episodes=4",
+            "after_train.paper.analyses.cka.max_episodes=2", "after_train.paper.analyses.probes.max_episodes=8",
             "after_train.paper.analyses.diagnostic.max_episodes=2"]
     run(args, timeout=3000)
     jobs = sorted(p.parent.relative_to(sweep).as_posix() for p in sweep.glob("*/seed*/metrics.json"))
@@ -266,5 +306,6 @@ def test_two_arm_two_seed_paper_grid_end_to_end(tmp_path: Path, tiny_dataset: Pa
     assert (sweep / "report" / "success_per_suite.png").is_file()
     stamp = {j: (sweep / j / "metrics.json").stat().st_mtime_ns for j in jobs}
     again = run(args, timeout=600)
-    assert again.stderr.count("already holds a finished run of this config") == 4, again.stderr[-3000:]
+    log = again.stdout + again.stderr  # Hydra logs to the console (stdout)
+    assert log.count("already holds a finished run of this config") == 4, log[-3000:]
     assert stamp == {j: (sweep / j / "metrics.json").stat().st_mtime_ns for j in jobs}
