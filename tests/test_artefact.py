@@ -285,5 +285,5 @@ def test_vqa_benchmark_on_a_policy_export_and_checkpoint(tiny_export, tmp_path):
     assert torch.equal(bb(imgs, ["what color is the mug ?"]).final_hidden,
                        policy.backbone(imgs, ["what color is the mug ?"]).final_hidden)
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ValueError, match="neither a backbone folder"):
+    with pytest.raises(ValueError, match="not a backbone folder .* nor a policy"):
         load_backbone_for_vqa(str(tmp_path / "empty"))

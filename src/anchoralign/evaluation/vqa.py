@@ -253,7 +253,7 @@ def load_backbone_for_vqa(ckpt: str | Path | None):
     from anchoralign.models.artefact import is_policy_path, load_policy
 
     if not is_policy_path(p):
-        raise ValueError(f"ckpt={p} is neither a backbone folder (config.json + model.safetensors + tokenizer/) nor a "
+        raise ValueError(f"ckpt={p} is not a backbone folder (config.json + model.safetensors + tokenizer/) nor a "
                          "policy (an export/ folder or a Lightning .ckpt of a train.py run)")
     # A finetuned policy through the one policy loader: its VLM as finetuned (LoRA adapters on).
     return load_policy(p).policy.backbone.eval(), str(p)
