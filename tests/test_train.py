@@ -60,7 +60,7 @@ def test_every_experiment_runs_3_steps(exp, dataset, tmp_path):
     assert m["global_step"] == 3
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
     assert (tmp_path / "checkpoints" / "step_000002.ckpt").is_file()  # periodic
-    for f in ("model.safetensors", "config.yaml", "norm_stats.json", "meta.json"):
+    for f in ("model.safetensors", "policy.json", "processor.json", "norm_stats.json", "config.yaml"):  # models/artefact.py
         assert (tmp_path / "export" / f).is_file()
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     fin = metrics["final"]
