@@ -21,7 +21,7 @@ from anchoralign.training.export import export_policy
 
 from test_artefact import HEAD, LORA, META, Obs, stats
 
-LIMIT = 64 * 1024  # bytes; one 64x64 two-camera request is ~25 KB
+LIMIT = 256 * 1024  # bytes; a two-camera request is ~25 KB at 64 px, ~100 KB at 128 px
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +88,9 @@ def test_metadata_and_actions_equal_in_process(server, rollout):
             assert out["direction"] == rollout.diagnose(obs)
             assert out["server_timing"]["infer_ms"] > 0
         assert "direction" not in c.infer(request(Obs(0)))
+        big = Obs(5, size=96)  # another size: resized by the server exactly as in-process when asked to
+        np.testing.assert_array_equal(c.infer(request(big, **{"anchoralign/resize": True}))["actions"],
+                                      rollout.act_chunk(big))
 
 
 def test_openpi_client_drives_the_server(server, rollout):
@@ -106,6 +109,8 @@ BAD = [
      r"observation/images/front has shape \[32, 32, 3\], expected \[64, 64, 3\]"),
     (lambda r: r.update({"observation/images/front": np.zeros((64, 64, 3), np.float32)}),
      "observation/images/front has dtype float32, expected uint8"),
+    (lambda r: r.update({"observation/images/front": np.zeros((32, 32, 4), np.uint8), "anchoralign/resize": True}),
+     r"observation/images/front has shape \[32, 32, 4\], expected \[64, 64, 3\]"),
     (lambda r: r["observation/state"].__setitem__(3, np.nan), "observation/state contains NaN or inf at index 3"),
     (lambda r: r.update({"observation/state": np.zeros(7, np.float32)}), r"observation/state has shape \[7\], expected \[8\]"),
     (lambda r: r.update({"prompt": 5}), "prompt must be a non-empty string"),
@@ -201,7 +206,8 @@ def test_eval_through_the_server_matches_in_process(server, export, conf_dir, tm
 
 
 def test_served_rollout_frames_equal_in_process(server, rollout):
-    """The executed actions are the same: every rendered frame of an episode is identical."""
+    """The executed actions are the same: every rendered frame of an episode is identical (also when
+    the env renders at another size than the policy's: the server resizes as in-process)."""
     from anchoralign.evaluation.benchmarks import load_benchmark
     from anchoralign.evaluation.runner import RolloutConfig, episode_specs, run_episode
 

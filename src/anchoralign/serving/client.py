@@ -4,8 +4,8 @@
 
 The request is built from the server's metadata alone: the cameras and image shape it lists, the
 proprio under its state key, the instruction under its instruction key. An env image of another
-size is resized here (uint8, antialiased bilinear); at the policy's own size nothing is changed, so
-served and in-process rollouts see the same pixels.
+size is sent as it is, with the request's resize flag set: the server resizes it as an in-process
+rollout does, so served and in-process rollouts see the same pixels at any env resolution.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import wire
-from .server import DIAGNOSE_KEY, IMAGE_PREFIX, STATE_KEY
+from .server import DIAGNOSE_KEY, IMAGE_PREFIX, RESIZE_KEY, STATE_KEY
 
 
 class ServerError(RuntimeError):
@@ -59,15 +59,6 @@ class PolicyClient:
         self.close()
 
 
-def _resize_uint8(img: np.ndarray, size: int) -> np.ndarray:
-    import torch
-    import torch.nn.functional as F
-
-    x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float()
-    x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-    return x[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
-
-
 class RemoteRolloutPolicy:
     """A RolloutPolicy (evaluation/policy_api.py) served by a PolicyServer."""
 
@@ -106,7 +97,7 @@ class RemoteRolloutPolicy:
             img = np.asarray(obs.images[cam])
             side = spec["shape"][0]
             if side is not None and img.shape[:2] != (side, side):
-                img = _resize_uint8(img, int(side))
+                req[RESIZE_KEY] = True  # resized on the server, as in-process (not rounded to uint8 here)
             req[key] = img
         return req
 

@@ -14,7 +14,10 @@ Protocol (openpi's `WebsocketPolicyServer`, which `openpi-client` speaks):
 
 The observation is what the metadata's ``observation`` section lists: one uint8 [H, W, 3] image per
 camera under ``observation/images/<camera>``, the float [8] proprio under ``observation/state`` and
-the instruction string under ``prompt``; extra keys are ignored. Requests are checked in the event
+the instruction string under ``prompt``; extra keys are ignored. An image of another size is an
+error unless the request sets ``"anchoralign/resize": True``: then the server resizes it exactly as an
+in-process rollout does (float, antialiased bilinear), so a served rollout sees the same pixels as
+an in-process one at any env resolution (the package's client sets it). Requests are checked in the event
 loop, before any compute; inference runs on one worker thread, one request at a time, so a slow
 or bad client never blocks the others' handshakes, errors or queued requests.
 """
@@ -43,6 +46,7 @@ IMAGE_PREFIX = "observation/images/"
 PROMPT_KEY = "prompt"
 ACTIONS_KEY = "actions"
 DIAGNOSE_KEY = "anchoralign/diagnose"
+RESIZE_KEY = "anchoralign/resize"
 PROTOCOL = "openpi-websocket-msgpack"
 DEFAULT_MAX_MESSAGE_BYTES = 8 * 2 ** 20
 # A frame above this many times the limit is not read at all: websockets closes the connection with
@@ -87,6 +91,7 @@ def policy_metadata(rollout, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES)
                    "dtype": "float32",
                    "convention": "[dx, dy, dz, droll, dpitch, dyaw, gripper], de-normalised; gripper 1 = closed"},
         "diagnose_key": DIAGNOSE_KEY, "direction_words": list(DIRECTION_WORDS),
+        "resize_key": RESIZE_KEY,  # true: images of any [H, W, 3] size are resized by the server as in-process
         "label_space": str(rollout.meta.get("label_space", "raw")), "norm_stats": rollout.norm_stats.to_dict(),
         "max_message_bytes": int(max_message_bytes),
     }
@@ -104,6 +109,9 @@ def parse_request(msg: Any, metadata: dict[str, Any]) -> tuple[_Observation, boo
     if not isinstance(msg, dict):
         raise RequestError(f"a request is one msgpack map (observation key -> value), got {type(msg).__name__}")
     spec = metadata["observation"]
+    resize = msg.get(RESIZE_KEY, False)
+    if not isinstance(resize, bool):
+        raise RequestError(f"{RESIZE_KEY} must be true or false, got {resize!r:.40}")
     missing = [k for k in [*spec, PROMPT_KEY] if k not in msg]
     if missing:
         raise RequestError(f"the observation lacks {missing}; the policy expects {sorted([*spec, PROMPT_KEY])} "
@@ -125,6 +133,8 @@ def parse_request(msg: Any, metadata: dict[str, Any]) -> tuple[_Observation, boo
             continue
         if v.dtype != np.uint8:
             raise RequestError(f"{key} has dtype {v.dtype}, expected uint8 [H, W, 3] in 0..255")
+        if resize and v.ndim == 3 and v.shape[2] == 3 and min(v.shape[:2]) > 0:
+            ok_shape = True  # the policy's own resize (VLARolloutPolicy) brings it to the trained size
         if not ok_shape:
             raise RequestError(f"{key} has shape {list(v.shape)}, expected {shape} (uint8 HWC)")
         images[key[len(IMAGE_PREFIX):]] = np.array(v)  # a writable copy: the frame's buffer is read-only
