@@ -4,7 +4,7 @@ pi0-FAST maps FAST token i onto a fixed block of the LM's vocabulary (PaliGemma'
 tokens it overwrites) and scores it with the LM head, one softmax over the whole vocabulary. Here
 the block is appended: FAST token i is LM id V + i, where V is the LM head's vocabulary, and its
 row of the output (and tied input) embedding is a new trainable vector. Why appended and not
-overwritten: the tiny VLM's vocabulary has 137 words, every one of them used by the world's VQA and
+overwritten: the shipped tiny VLM's vocabulary has 137 tokens, all of them used by the world's VQA and
 prompts (co-training keeps answering with them), and FAST's alphabet alone needs 2*ceil(10*sqrt(16))+1
 = 81 ids at K = 8; and under LoRA the LM head is frozen, so overwritten rows could not move toward
 actions while appended rows can (pi0-FAST trains the whole model, overwritten rows included).

@@ -110,9 +110,10 @@ class CotrainVQA:
         if int(self.batch_size) < 1:
             raise ValueError(f"cotrain.batch_size must be >= 1, got {self.batch_size}")
 
-    def batch_at(self, step: int):
-        # Seeded by the step, so a resumed run draws the same VQA batches as an uninterrupted one.
-        return self.source.sample(self.batch_size, np.random.default_rng([int(self.seed), int(step)]))
+    def batch_at(self, step: int, rank: int = 0):
+        # Seeded by the step, so a resumed run draws the same VQA batches as an uninterrupted one; and by
+        # the rank, so DDP ranks draw different items (as their robot batches differ).
+        return self.source.sample(self.batch_size, np.random.default_rng([int(self.seed), int(step), int(rank)]))
 
 
 class AnchorAlignModule(pl.LightningModule):
@@ -175,7 +176,7 @@ class AnchorAlignModule(pl.LightningModule):
             terms.update(loss_fast=tl.loss, fast_acc=tl.accuracy, fast_tokens_per_chunk=tl.tokens_per_chunk)
             total = total + self.objective.lambda_fast * tl.loss
         if self.cotrain is not None and self.training:  # VQA joins training steps only (validation: robot data)
-            vb = self.cotrain.batch_at(self.global_step if self._trainer is not None else 0).to(batch.images.device)
+            vb = self.cotrain.batch_at(self.global_step, self.global_rank).to(batch.images.device)
             L_vqa = self.policy.backbone.answer_loss(vb.images, vb.questions, vb.answers)
             terms["loss_vqa"] = L_vqa
             total = total + self.objective.lambda_vqa * L_vqa
