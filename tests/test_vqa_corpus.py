@@ -9,9 +9,9 @@ from anchoralign.data.vqa import VQACorpus, collect_vqa, decode_png, encode_png
 from anchoralign.sim.tabletop import SceneSpec, TabletopConfig, TabletopEnv, world_words
 from anchoralign.sim.tabletop.scene import ObjectSpec, PlateSpec
 from anchoralign.sim.tabletop.vocabulary import DIRECTION_WORDS, SCATTER_WORDS, tokenize_words
-from anchoralign.sim.tabletop.vqa import caption, sample_vqa_scene, scene_questions
+from anchoralign.sim.tabletop.vqa import QTYPES, T_TASK_DIRECTION, T_TASK_DONE, caption, grid_cell, sample_vqa_scene, scene_questions
 
-ALL = {q: 1000 for q in ("colour", "shape", "count", "exist", "relation", "on", "direction", "gripper", "word", "caption")}
+ALL = {q: 1000 for q in QTYPES}
 
 
 def _scene():
@@ -47,12 +47,21 @@ def test_answers_on_a_constructed_scene():
         ("which way is the plate from the pink ball ?", "backward"),
         ("what is on the plate ?", "green bowl"),
         ("is the green bowl on the plate ?", "yes"),
-        ("which way is the red mug from the gripper ?", "down"),  # the gripper hovers over the mug
         ("which way is the gripper from the red mug ?", "up"),
+        # grounding: the 3 x 3 grid over the VQA region (x: back/middle/front, y: right/centre/left)
+        ("where is the red mug ?", "middle left"),
+        ("where is the blue cube ?", "middle right"),
+        ("where is the pink ball ?", "front centre"),
+        # the language-action diagnostic's own questions
+        (T_TASK_DIRECTION[0].format(task="pick up the red mug and place it on the plate"), "down"),
+        (T_TASK_DONE[0].format(task="pick up the green bowl and place it on the plate"), "yes"),
+        (T_TASK_DONE[0].format(task="pick up the red mug and place it on the plate"), "no"),
     }
     missing = expected - qa
     assert not missing, missing
-    # colour / shape questions come in two phrasings
+    # the gripper hovers over the mug; this question comes in two phrasings, like colour and shape
+    assert {a for q, a in qa if q in ("which way is the red mug from the gripper ?",
+                                      "which way should the gripper move to reach the red mug ?")} == {"down"}
     assert {a for q, a in qa if q in ("what colour is the mug ?", "which colour is the mug ?")} == {"red"}
     assert {a for q, a in qa if q in ("what shape is the pink object ?", "what is the pink object ?")} == {"ball"}
     wrong = {("is the red mug left of the blue cube ?", "no"), ("which way is the red mug from the blue cube ?", "right")}
@@ -64,6 +73,13 @@ def test_answers_on_a_constructed_scene():
         if q.startswith("is there a "):
             name = q[len("is there a ") : -2]
             assert a == ("yes" if name in {o.name for o in _scene().objects} else "no"), q
+
+
+def test_grid_cells_and_their_margin():
+    assert grid_cell((0.13, 0.27)) == "front left" and grid_cell((-0.19, -0.27)) == "back right"
+    assert grid_cell((-0.03, 0.0)) == "middle centre"
+    edge = -0.20 + (0.14 + 0.20) / 3  # the back/middle border
+    assert grid_cell((edge + 0.01, 0.0)) is None and grid_cell((edge + 0.02, 0.0)) == "middle centre"
 
 
 def test_caption_orders_objects_left_to_right():
@@ -164,7 +180,8 @@ def test_segmentation_is_stored_and_labels_each_object(corpus_dir):
 
     out, _ = corpus_dir
     corpus = VQACorpus(out, "all")
-    assert corpus.has_segmentation and json.loads((out / "meta.json").read_text())["version"] == 2
+    assert corpus.has_segmentation and json.loads((out / "meta.json").read_text())["version"] == 3
+    assert all(len(corpus.scene(s)["eef_pos"]) == 3 for s in corpus.scene_ids)  # version 3: the gripper
     env = TabletopEnv(TabletopConfig(image_size=32, n_objects=(2, 7), max_objects=8))
     hits = total = 0
     try:

@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from anchoralign.objectives.labels import DIRECTION_WORDS
+from anchoralign.sim.tabletop.vqa import T_TASK_DIRECTION, T_TASK_DONE
 
 AXES: tuple[str, ...] = ("direction", "task_completion", "grasp", "orientation")
 COMPLETION_CLASSES: tuple[str, ...] = ("no", "yes")
@@ -60,10 +61,9 @@ CLASSES: dict[str, tuple[str, ...]] = {
 NO_LABEL = -1  # an unparseable answer, or a frame without a top-1 label
 
 QUESTIONS: dict[str, str] = {
-    "direction": "The robot's task is: {task}. What direction will the robot move next? "
-                 "Answer in one word: forward, backward, left, right, up or down.",
-    "task_completion": "In this current state do you think the robot has completed the task: {task}? "
-                       "Answer in one word yes or no.",
+    # the paper's two templates; the embedded world's VQA corpus asks them too (sim.tabletop.vqa)
+    "direction": T_TASK_DIRECTION[0],
+    "task_completion": T_TASK_DONE[0],
     "grasp": "Is the robot's gripper open or closed? Answer in one word: open or closed.",
     "orientation": "The robot's task is: {task}. How will the robot's gripper rotate next? Answer with one of: no rotation, "
                    "roll clockwise, roll counterclockwise, pitch up, pitch down, yaw left or yaw right.",

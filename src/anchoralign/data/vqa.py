@@ -1,13 +1,14 @@
 """The VQA/caption corpus of the embedded world: file format, writer, reader.
 
 On disk (a folder):
-  meta.json       {"format": "anchoralign-vqa", "version": 2, "image_size", "cameras", "seed",
+  meta.json       {"format": "anchoralign-vqa", "version": 3, "image_size", "cameras", "seed",
                    "heldout_fraction", "n_scenes", "n_items", "splits": {split: {"scenes", "items"}},
                    "qtypes": {qtype: items}, "answers": {qtype: {answer: items}}, "words": [...]}
   scenes.parquet  one row per rendered scene: scene_id int32, split string, front binary (PNG),
                   wrist binary (PNG), front_seg / wrist_seg binary (grayscale PNG of per-pixel instance
                   labels, `sim.tabletop.env` SEG_* convention; version >= 2), scene string
-                  (SceneSpec.to_dict() as JSON)
+                  (SceneSpec.to_dict() as JSON, plus "eef_pos": the gripper's world position in
+                  metres, version >= 3)
   qa.parquet      one row per question: scene_id int32, split string, question string,
                   answer string, qtype string
 Images are stored once per scene (every question of a scene shares them), uint8 RGB, upright.
@@ -30,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 FORMAT = "anchoralign-vqa"
-VERSION = 2  # 2: per-pixel instance labels (front_seg, wrist_seg)
+VERSION = 3  # 2: per-pixel instance labels (front_seg, wrist_seg); 3: the gripper's position per scene
 CAMERAS = ("front", "wrist")
 SEG_COLUMNS = tuple(f"{c}_seg" for c in CAMERAS)
 SPLITS = ("train", "heldout")
@@ -140,7 +141,7 @@ def collect_vqa(
             for cam, col in zip(CAMERAS, SEG_COLUMNS):
                 scenes[cam].append(encode_png(obs.images[cam]))
                 scenes[col].append(encode_png(seg[cam]))
-            scenes["scene"].append(json.dumps(scene.to_dict()))
+            scenes["scene"].append(json.dumps({**scene.to_dict(), "eef_pos": [float(v) for v in env.eef_pos]}))
             for item in scene_questions(scene, env.eef_pos, rng, per_scene):
                 qa["scene_id"].append(i)
                 qa["split"].append(split)

@@ -12,6 +12,14 @@ The Scatter control's words get non-motion meanings: "purple" is a colour, "seve
 scenes hold up to seven objects) and a number ("what number comes after six?"), and
 "today", "music", "tree", "math" answer fixed general-knowledge word questions (qtype "word").
 Every answer is one or two words (exact-match scoring) except qtype "caption", a sentence.
+
+Grounding questions teach "where" before "which is left of which": "where is the red mug ?" is
+answered with the cell of a 3 x 3 grid over the VQA region ("front left", "middle centre", ...),
+asked only when the object is at least `GRID_MARGIN` from a cell border. Two question types use the
+language-action diagnostic's own templates (`T_TASK_DIRECTION`, `T_TASK_DONE`, which
+`analysis.diagnostic_labels` asks), so a VLM pretrained here answers them in words that parse:
+"task_direction" answers the scripted expert's next motion towards the task's object (over it along
+the dominant horizontal axis, then down), "task_done" whether the task's object already rests on the plate.
 """
 
 from __future__ import annotations
@@ -34,9 +42,10 @@ from .scene import (
     as_rng,
     place_footprints,
 )
-from .vocabulary import COLOURS, DIRECTION_WORDS, NUMBER_WORDS, SHAPES
+from .vocabulary import COLOURS, DIRECTION_WORDS, NUMBER_WORDS, SHAPES, instruction_for
 
-QTYPES = ("colour", "shape", "count", "exist", "relation", "on", "direction", "gripper", "word", "caption")
+QTYPES = ("colour", "shape", "count", "exist", "where", "relation", "on", "direction", "gripper", "task_direction",
+          "task_done", "word", "caption")
 PLURAL = {s: s + "s" for s in SHAPES}
 RELATIONS = {  # phrase -> (axis, sign)
     "left of": (1, +1),
@@ -47,6 +56,7 @@ RELATIONS = {  # phrase -> (axis, sign)
 AXIS_WORDS = {(0, +1): "forward", (0, -1): "backward", (1, +1): "left", (1, -1): "right", (2, +1): "up", (2, -1): "down"}
 assert set(AXIS_WORDS.values()) == set(DIRECTION_WORDS)
 MARGIN = 0.04  # metres: relations closer than this are not asked
+APPROACH_RADIUS = 0.02  # metres: a gripper this near above its object moves down next
 DOMINANCE = 1.5
 
 T_COLOUR = ("what colour is the {shape} ?", "which colour is the {shape} ?")
@@ -59,9 +69,19 @@ T_RELATION = ("is the {a} {rel} the {b} ?",)
 T_ON_WHAT = ("what is on the plate ?",)
 T_ON_YN = ("is the {a} on the plate ?",)
 T_DIRECTION = ("which way is the {a} from the {b} ?",)
-T_GRIPPER_TO = ("which way is the {a} from the gripper ?",)
+T_GRIPPER_TO = ("which way is the {a} from the gripper ?", "which way should the gripper move to reach the {a} ?")
 T_GRIPPER_FROM = ("which way is the gripper from the {a} ?",)
 T_CAPTION = ("describe the scene .",)
+T_WHERE = ("where is the {a} ?",)
+# The language-action diagnostic's questions (analysis.diagnostic_labels.QUESTIONS reads these two).
+T_TASK_DIRECTION = ("The robot's task is: {task}. What direction will the robot move next? "
+                    "Answer in one word: forward, backward, left, right, up or down.",)
+T_TASK_DONE = ("In this current state do you think the robot has completed the task: {task}? "
+               "Answer in one word yes or no.",)
+# 3 x 3 grid over VQA_REGION: rows along x (robot's forward axis), columns along y (left = +y)
+GRID_ROWS = ("back", "middle", "front")
+GRID_COLS = ("right", "centre", "left")
+GRID_MARGIN = 0.015  # metres: objects nearer a cell border are not asked about
 CAPTION_TAIL = " on the table"
 WORD_FACTS: tuple[tuple[str, str], ...] = (
     ("what grows in a forest ?", "tree"),
@@ -77,7 +97,8 @@ WORD_FACTS: tuple[tuple[str, str], ...] = (
 )
 T_NEXT_NUMBER = ("what number comes after {number} ?",)
 YES, NO, NOTHING = "yes", "no", "nothing"
-PER_SCENE = {"colour": 2, "shape": 2, "count": 3, "exist": 2, "relation": 3, "on": 1, "direction": 3, "gripper": 2, "word": 1, "caption": 1}
+PER_SCENE = {"colour": 2, "shape": 2, "count": 3, "exist": 2, "where": 3, "relation": 3, "on": 1, "direction": 3,
+             "gripper": 2, "task_direction": 1, "task_done": 1, "word": 1, "caption": 1}
 
 
 @dataclass(frozen=True)
@@ -92,11 +113,13 @@ def template_texts() -> list[str]:
     fmt = string.Formatter()
     templates = (
         T_COLOUR + T_SHAPE + T_COUNT_ALL + T_COUNT_SHAPE + T_COUNT_COLOUR + T_EXIST + T_RELATION + T_ON_WHAT
-        + T_ON_YN + T_DIRECTION + T_GRIPPER_TO + T_GRIPPER_FROM + T_CAPTION + T_NEXT_NUMBER
+        + T_ON_YN + T_DIRECTION + T_GRIPPER_TO + T_GRIPPER_FROM + T_CAPTION + T_NEXT_NUMBER + T_WHERE
+        + T_TASK_DIRECTION + T_TASK_DONE
     )
     out = [" ".join(lit for lit, *_ in fmt.parse(t)) for t in templates]
     out += [q + " " + a for q, a in WORD_FACTS]
     out += list(RELATIONS) + list(PLURAL.values()) + [YES, NO, NOTHING, "a", "and", "plate", "gripper", ",", CAPTION_TAIL]
+    out += list(GRID_ROWS) + list(GRID_COLS)
     return out
 
 
@@ -135,6 +158,26 @@ def sample_vqa_scene(rng_or_seed, n_objects=(2, 7), on_plate_prob: float = 0.5, 
 
 def _on_plate(o: ObjectSpec, plate: PlateSpec) -> bool:
     return math.hypot(o.xy[0] - plate.xy[0], o.xy[1] - plate.xy[1]) < PLATE_RADIUS
+
+
+def grid_cell(xy) -> str | None:
+    """ "front left" etc.: the 3 x 3 cell of VQA_REGION holding `xy`, None within GRID_MARGIN of a border."""
+    words = []
+    for v, (lo, hi), names in ((xy[0], VQA_REGION[0], GRID_ROWS), (xy[1], VQA_REGION[1], GRID_COLS)):
+        edges = np.linspace(lo, hi, 4)
+        k = int(np.clip(np.searchsorted(edges, v) - 1, 0, 2))
+        if min(abs(v - edges[k]) if k > 0 else np.inf, abs(edges[k + 1] - v) if k < 2 else np.inf) < GRID_MARGIN:
+            return None
+        words.append(names[k])
+    return " ".join(words)
+
+
+def _next_move(delta: np.ndarray) -> str | None:
+    """The scripted expert's first motion towards an object `delta` away from the gripper: over it
+    first (the dominant horizontal axis), then down once within APPROACH_RADIUS of above it."""
+    if math.hypot(delta[0], delta[1]) < APPROACH_RADIUS:
+        return "down" if delta[2] < -MARGIN else None
+    return _dominant(np.asarray(delta[:2]))
 
 
 def _dominant(delta: np.ndarray) -> str | None:
@@ -215,11 +258,23 @@ def scene_questions(scene: SceneSpec, eef_pos, rng_or_seed, per_scene: dict[str,
     for i in unique:
         w = _dominant(centre[i] - eef)
         if w is not None:
-            grip.append(QA(T_GRIPPER_TO[0].format(a=names[i]), w, "gripper"))
+            grip.append(QA(pick(T_GRIPPER_TO).format(a=names[i]), w, "gripper"))
         w = _dominant(eef - centre[i])
         if w is not None:
             grip.append(QA(T_GRIPPER_FROM[0].format(a=names[i]), w, "gripper"))
     cands["gripper"] = grip
+    cands["where"] = [QA(T_WHERE[0].format(a=names[i]), w, "where") for i in unique
+                      if not _on_plate(objs[i], plate) and (w := grid_cell(objs[i].xy)) is not None]
+    # the diagnostic's questions, about the task of fetching one uniquely named object to the plate
+    task_dir, done_yes, done_no = [], [], []
+    for i in unique:
+        task = instruction_for(objs[i].colour, objs[i].shape)
+        w = _next_move(centre[i] - eef)
+        if w is not None and not _on_plate(objs[i], plate):
+            task_dir.append(QA(T_TASK_DIRECTION[0].format(task=task), w, "task_direction"))
+        (done_yes if _on_plate(objs[i], plate) else done_no).append(
+            QA(T_TASK_DONE[0].format(task=task), YES if _on_plate(objs[i], plate) else NO, "task_done"))
+    cands["task_direction"] = task_dir
     fact = WORD_FACTS[int(rng.integers(len(WORD_FACTS)))]
     k = int(rng.integers(len(NUMBER_WORDS) - 1))
     cands["word"] = [QA(fact[0], fact[1], "word"), QA(T_NEXT_NUMBER[0].format(number=NUMBER_WORDS[k]), NUMBER_WORDS[k + 1], "word")]
@@ -256,6 +311,11 @@ def scene_questions(scene: SceneSpec, eef_pos, rng_or_seed, per_scene: dict[str,
                     out.append(side.pop(int(rng.integers(len(side)))))
         elif q == "direction":
             take(dirs, n)
+        elif q == "task_done":
+            # "yes" needs a uniquely named object on the plate (a minority of scenes): a scene without one
+            # asks only now and then, so "no" is not the answer to learn
+            if done_yes or rng.random() < 0.15:
+                take(done_yes + done_no, n)
         else:
             take(cands[q], n)
     return out
