@@ -69,6 +69,20 @@ class PrismaticConfig:
     # k > 1: each k x k block of neighbouring patches is concatenated into one vector before the
     # projector (Qwen2-VL's patch merger), so the LM gets 1/k^2 as many vision tokens. Prismatic: 1.
     projector_merge: int = 1
+    # Early convolutions before each tower (Xiao et al. 2021, "Early Convolutions Help Transformers
+    # See Better"): one stage per entry, a stride-2 and a stride-1 3x3 conv with GroupNorm + GELU, of
+    # that many channels. The tower then patchifies the stem's feature map (its config's image_size =
+    # image_size / 2**len(conv_stem), num_channels = conv_stem[-1]). From scratch at 64 px a linear
+    # patch embedding cannot tell a mug from a can (the towers' shape probe); real backbones: None.
+    conv_stem: list[int] | None = None
+    # Two coordinate channels (x, y in [-1, 1]) appended to the stem's input (CoordConv; FiLM on CLEVR):
+    # the tokens carry where they are as features, which spatial questions and the policy compare.
+    coord_channels: bool = False
+
+    @property
+    def tower_image_size(self) -> int:
+        """The size of the map each tower patchifies: the image, or the conv stem's output."""
+        return self.image_size // 2 ** len(self.conv_stem or ())
 
     def dino_config(self):
         kw = dict(self.dino)
@@ -102,19 +116,28 @@ class PrismaticVisionBackbone(nn.Module):
     def __init__(self, config: PrismaticConfig):
         super().__init__()
         dcfg, scfg = config.dino_config(), config.siglip_config()
+        stem = list(config.conv_stem or ())
+        if stem and config.image_size % 2 ** len(stem):
+            raise ValueError(f"image_size={config.image_size} is not divisible by the conv stem's stride {2 ** len(stem)}")
         for name, c in (("dino", dcfg), ("siglip", scfg)):
-            if c.image_size != config.image_size:
-                raise ValueError(f"{name} image_size={c.image_size} differs from the backbone image_size={config.image_size}")
+            if c.image_size != config.tower_image_size:
+                raise ValueError(f"{name} image_size={c.image_size} differs from the size it sees, {config.tower_image_size} "
+                                 f"(image_size={config.image_size}, conv stem {stem or 'none'})")
+            if stem and c.num_channels != stem[-1]:
+                raise ValueError(f"{name} num_channels={c.num_channels} must equal the conv stem's last width {stem[-1]}")
         if dcfg.patch_size != scfg.patch_size:
             raise ValueError(f"dino patch {dcfg.patch_size} != siglip patch {scfg.patch_size}: patches cannot be fused")
         self.featurizer = (Dinov2WithRegistersModel if isinstance(dcfg, Dinov2WithRegistersConfig) else Dinov2Model)(dcfg)
         self.fused_featurizer = SiglipVisionModel(scfg)
+        # one stem per tower: each tower keeps its own image features, as the two pretrained towers do
+        self.featurizer_stem = ConvStem(stem, config.coord_channels) if stem else None
+        self.fused_featurizer_stem = ConvStem(stem, config.coord_channels) if stem else None
         self.feature_layer = config.vision_feature_layer
         self.feature_norm = config.vision_feature_norm
         self.image_size = config.image_size
         self.resize_mode = config.resize_mode
         self.dino_prefix = 1 + getattr(dcfg, "num_register_tokens", 0)  # CLS + registers are dropped
-        self.num_patches = (config.image_size // dcfg.patch_size) ** 2
+        self.num_patches = (config.tower_image_size // dcfg.patch_size) ** 2
         self.embed_dim = dcfg.hidden_size + scfg.hidden_size
         self.register_buffer("dino_mean", torch.tensor(DINO_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("dino_std", torch.tensor(DINO_STD).view(1, 3, 1, 1), persistent=False)
@@ -132,11 +155,41 @@ class PrismaticVisionBackbone(nn.Module):
         dtype = self.featurizer.embeddings.patch_embeddings.projection.weight.dtype
         d_in = ((pixels - self.dino_mean) / self.dino_std).to(dtype)
         s_in = ((pixels - self.siglip_mean) / self.siglip_std).to(dtype)
+        if self.featurizer_stem is not None:
+            d_in, s_in = self.featurizer_stem(d_in), self.fused_featurizer_stem(s_in)
         d = self.featurizer(pixel_values=d_in, output_hidden_states=True).hidden_states[self.feature_layer]
         s = self.fused_featurizer(pixel_values=s_in, output_hidden_states=True).hidden_states[self.feature_layer]
         if self.feature_norm:
             d, s = self.featurizer.layernorm(d), self.fused_featurizer.post_layernorm(s)
         return torch.cat([d[:, self.dino_prefix :], s], dim=-1)
+
+
+class ConvStem(nn.Module):
+    """[M, 3, H, W] -> [M, widths[-1], H / 2**len(widths), W / 2**len(widths)]: per stage a stride-2 and
+    a stride-1 3x3 conv, each with GroupNorm and GELU (GroupNorm: batch statistics would couple the
+    cameras and scenes of a batch, and a policy's batch of one). Optional CoordConv channels."""
+
+    def __init__(self, widths: Sequence[int], coord_channels: bool = False):
+        super().__init__()
+        if not widths or any(int(w) < 1 for w in widths):
+            raise ValueError(f"conv_stem widths must be positive integers, got {list(widths)}")
+        self.coord_channels = coord_channels
+        layers: list[nn.Module] = []
+        c = 3 + (2 if coord_channels else 0)
+        for w in widths:
+            for stride in (2, 1):
+                layers += [nn.Conv2d(c, int(w), 3, stride=stride, padding=1, bias=False),
+                           nn.GroupNorm(math.gcd(8, int(w)), int(w)), nn.GELU()]
+                c = int(w)
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.coord_channels:
+            m, _, h, w = x.shape
+            ys = torch.linspace(-1, 1, h, device=x.device, dtype=x.dtype).view(1, 1, h, 1).expand(m, 1, h, w)
+            xs = torch.linspace(-1, 1, w, device=x.device, dtype=x.dtype).view(1, 1, 1, w).expand(m, 1, h, w)
+            x = torch.cat([x, xs, ys], dim=1)
+        return self.layers(x)
 
 
 class FusedGELUMLPProjector(nn.Module):

@@ -20,10 +20,16 @@ ASSET_DIR_NAME = "tiny_vlm"
 
 
 def tiny_config(vocab_size: int, num_cameras: int = 2, image_size: int = 64, patch_size: int = 8,
-                projector_merge: int = 1) -> PrismaticConfig:
+                projector_merge: int = 1, conv_stem: list[int] | None = None, coord_channels: bool = False) -> PrismaticConfig:
+    """`patch_size` is in image pixels; with a conv stem of stride s the towers patchify its map with
+    patch_size / s (patch 8 and a two-stage stem: 2 x 2 patches of the 16 x 16 map)."""
+    stride = 2 ** len(conv_stem or ())
+    if patch_size % stride:
+        raise ValueError(f"patch_size={patch_size} is not a multiple of the conv stem's stride {stride}")
     tower = dict(
         hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2,
-        image_size=image_size, patch_size=patch_size, layer_norm_eps=1e-6,
+        image_size=image_size // stride, patch_size=patch_size // stride, layer_norm_eps=1e-6,
+        **({"num_channels": int(conv_stem[-1])} if conv_stem else {}),
     )
     llm = dict(
         vocab_size=vocab_size, hidden_size=128, intermediate_size=384, num_hidden_layers=4,
@@ -46,17 +52,21 @@ def tiny_config(vocab_size: int, num_cameras: int = 2, image_size: int = 64, pat
         resize_mode="bilinear",
         camera_names=["front", "wrist"][:num_cameras] if num_cameras <= 2 else [f"cam{i}" for i in range(num_cameras)],
         projector_merge=projector_merge,
+        conv_stem=list(conv_stem) if conv_stem else None,
+        coord_channels=coord_channels,
     )
 
 
 def build_tiny_vlm(seed: int = 0, num_cameras: int = 2, tokenizer=None, patch_size: int = 8,
-                   projector_merge: int = 1) -> PrismaticBackbone:
+                   projector_merge: int = 1, conv_stem: list[int] | None = None,
+                   coord_channels: bool = False, image_size: int = 64) -> PrismaticBackbone:
     """A randomly initialised tiny VLM (what pretraining starts from and tests build). patch_size=4
     with projector_merge=2 keeps the 64 LM tokens per image of the default and gives the towers
     4x finer patches (benchmarks/tower_shapes.py)."""
     tokenizer = tokenizer or build_tiny_tokenizer()
     torch.manual_seed(seed)
-    cfg = tiny_config(len(tokenizer), num_cameras=num_cameras, patch_size=patch_size, projector_merge=projector_merge)
+    cfg = tiny_config(len(tokenizer), num_cameras=num_cameras, image_size=image_size, patch_size=patch_size,
+                      projector_merge=projector_merge, conv_stem=conv_stem, coord_channels=coord_channels)
     return PrismaticBackbone(cfg, tokenizer)
 
 
