@@ -1,6 +1,7 @@
 """The shipped tiny VLM: loads from the package assets, has the documented size, answers VQA."""
 
 import json
+import math
 
 import pytest
 import torch
@@ -78,8 +79,8 @@ def test_pretraining_scales_the_whole_vision_side_lr():
     from anchoralign.training.pretrain_vlm import VLMPretrainModule
 
     bb = build_tiny_vlm(seed=0)
-    opt = VLMPretrainModule(bb, lr=1e-3, vision_lr_scale=0.1).configure_optimizers()["optimizer"]
-    lr_of = {id(p): g["initial_lr"] for g in opt.param_groups for p in g["params"]}  # before warmup
+    opt = VLMPretrainModule(bb, lr=1e-3, vision_lr_scale=0.1, warmup_steps=1).configure_optimizers()["optimizer"]
+    lr_of = {id(p): g["lr"] for g in opt.param_groups for p in g["params"]}  # step 0, after the 1-step warmup
     assert len(lr_of) == sum(1 for _ in bb.parameters())
     for name, p in bb.named_parameters():
         vision = name.startswith(("vision_backbone.", "projector."))
@@ -102,7 +103,7 @@ def test_dense_patch_loss_reaches_only_the_vision_side_and_learns(tmp_path):
     torch.manual_seed(0)
     m = VLMPretrainModule(build_tiny_vlm(seed=0), lr=3e-3, patch_loss_weight=1.0)
     _, terms = m._losses(batch, "question")
-    assert set(terms) == {"colour", "kind"}
+    assert set(terms) == {"colour", "kind", "geometry", "object_shape", "object_colour"}
     terms["kind"][0].backward()
     grads = {n: p.grad for n, p in m.backbone.named_parameters()}
     assert all(g is None for n, g in grads.items() if n.startswith("language_model."))
@@ -122,3 +123,58 @@ def test_dense_patch_loss_reaches_only_the_vision_side_and_learns(tmp_path):
         m._losses(without, "question")
     with pytest.raises(ValueError, match="patch_loss_weight must be >= 0"):
         VLMPretrainModule(build_tiny_vlm(seed=0), patch_loss_weight=-1.0)
+
+
+def test_conv_stem_towers_keep_the_token_grid_and_see_through_the_stem():
+    """A conv stem (stride 2**stages) feeds each tower; the LM still gets an 8x8 grid per camera."""
+    from anchoralign.models.backbones.prismatic import PrismaticBackbone, PrismaticConfig
+    from anchoralign.models.backbones.tiny import build_tiny_vlm
+
+    bb = build_tiny_vlm(seed=0, image_size=128, patch_size=16, conv_stem=[8, 16, 16], coord_channels=True)
+    assert bb.config.tower_image_size == 16 and bb.config.dino["patch_size"] == 2 and bb.num_vision_tokens == 2 * 64
+    x = torch.rand(2, 2, 3, 128, 128, requires_grad=True)
+    out = bb.embed_images(x)
+    assert out.shape == (2, 128, bb.hidden_size)
+    out[0, 5].sum().backward()  # one token of camera 0 of sample 0 depends on its own image only
+    assert x.grad[0, 0].abs().sum() > 0 and x.grad[0, 1].abs().sum() == 0 and x.grad[1].abs().sum() == 0
+    names = {n for n, _ in bb.named_parameters()}
+    assert any(n.startswith("vision_backbone.featurizer_stem.") for n in names)
+    assert any(n.startswith("vision_backbone.fused_featurizer_stem.") for n in names)
+    cfg = bb.config.to_dict()
+    with pytest.raises(ValueError, match="image_size=16 differs from the size it sees, 32"):
+        PrismaticBackbone(PrismaticConfig.from_dict({**cfg, "conv_stem": [8, 16]}), bb.tokenizer)
+    with pytest.raises(ValueError, match="not a multiple of the conv stem's stride 8"):
+        build_tiny_vlm(image_size=128, patch_size=4, conv_stem=[8, 16, 16])
+
+
+def test_conv_stem_backbone_round_trips(tmp_path):
+    from anchoralign.models.backbones.prismatic import PrismaticBackbone
+    from anchoralign.models.backbones.tiny import build_tiny_vlm
+
+    bb = build_tiny_vlm(seed=1, conv_stem=[8, 16], coord_channels=True).eval()
+    x = torch.rand(1, 2, 3, 64, 64)
+    again = PrismaticBackbone.from_pretrained(bb.save_pretrained(tmp_path / "b"))
+    assert again.config.conv_stem == [8, 16] and again.config.coord_channels
+    torch.testing.assert_close(again.embed_images(x), bb.embed_images(x))
+
+
+def test_pretraining_stages_schedule_the_lm_after_the_towers():
+    """Stage 1 (tower_steps): the LM's lr is zero; then it warms up while the vision side drops to
+    vision_lr_scale; both decay on one cosine."""
+    from anchoralign.models.backbones.tiny import build_tiny_vlm
+    from anchoralign.training.pretrain_vlm import VLMPretrainModule
+
+    m = VLMPretrainModule(build_tiny_vlm(seed=0), lr=1e-3, warmup_steps=10, max_steps=110, vision_lr_scale=0.1,
+                          patch_loss_weight=1.0, tower_steps=10, min_lr_ratio=0.0)
+    lm = [m.lr_factor(s, vision=False) for s in (0, 9, 10, 14, 19, 60, 109)]
+    vis = [m.lr_factor(s, vision=True) for s in (0, 4, 9, 10, 60)]
+    assert lm[:2] == [0.0, 0.0] and lm[2] == pytest.approx(0.1)
+    assert lm[3] == pytest.approx(0.5 * 0.5 * (1 + math.cos(math.pi * 0.04)))  # half-way through the warmup
+    assert lm[4] == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.09)))  # warm, on the cosine
+    assert lm[5] == pytest.approx(0.5) and lm[6] == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.99)))
+    assert vis[:3] == [pytest.approx(0.1), pytest.approx(0.5), pytest.approx(1.0)]
+    assert vis[3] == pytest.approx(0.1) and vis[4] == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="set pretrain.patch_loss_weight > 0"):
+        VLMPretrainModule(build_tiny_vlm(seed=0), max_steps=20, tower_steps=10)
+    with pytest.raises(ValueError, match="must be in"):
+        VLMPretrainModule(build_tiny_vlm(seed=0), max_steps=20, tower_steps=20, patch_loss_weight=1.0)

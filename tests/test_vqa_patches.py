@@ -42,13 +42,14 @@ def test_bad_grid_and_unknown_object_are_named():
 
 def test_object_patch_weights_pool_each_visible_object():
     from anchoralign.data.vqa_patches import object_patch_weights
-    from anchoralign.sim.tabletop.vocabulary import SHAPES
+    from anchoralign.sim.tabletop.vocabulary import COLOURS, SHAPES
 
     seg = np.zeros((16, 16), np.uint8)
     seg[0:4, 6:10] = 1  # the mug: 8 px in patch 0, 8 px in patch 1
     seg[15, 15] = 2  # the ball: one pixel, below min_pixels
-    w, y = object_patch_weights(seg, SCENE, grid=2, max_objects=3)
+    w, y, c = object_patch_weights(seg, SCENE, grid=2, max_objects=3)
     np.testing.assert_allclose(w[0], [0.5, 0.5, 0, 0])
     assert y.tolist() == [SHAPES.index("mug"), -100, -100] and not w[1:].any()
+    assert c.tolist() == [COLOURS.index(SCENE["objects"][0]["colour"]), -100, -100]
     with pytest.raises(ValueError, match="max_objects=1"):
         object_patch_weights(seg, SCENE, grid=2, max_objects=1)

@@ -1,42 +1,59 @@
 # @package _global_
-# Pretrain the tiny VLM on the embedded world's VQA/caption corpus:
+# Pretrain the tiny VLM on the embedded world's VQA/caption corpus, from nothing (the corpus is
+# rendered when absent):
 #   python train.py +experiment=pretrain_vlm [pretrain.install=true]
-# This is stage 1 of src/anchoralign/assets/tiny_vlm/; its pretrain_metrics.json lists the later stages
-# (this recipe again with pretrain.init_from=<previous run>/export/backbone). install=true copies
-# <run>/export/backbone there.
+# One command rebuilds src/anchoralign/assets/tiny_vlm/ (install=true copies <run>/export/backbone
+# there): tower_steps of dense vision supervision, then the VQA next-token loss with the dense terms
+# kept (training/pretrain_vlm.py). It runs on the shared trainer / callbacks / logger groups: an
+# interrupted run resumes from <run>/checkpoints/last.ckpt when started again in the same run dir
+# (hydra.run.dir=<run>), the order of batches after the resume point excepted.
 task: pretrain_vlm
 seed: 0
+tags: [pretrain_vlm]
+eval_at_end: false
+
+trainer:
+  max_steps: 6300               # 3,000 tower steps (~14 min) + 3,300 VQA steps (~1.1 s each on one core)
+  val_check_interval: 500       # steps between validation passes (loss + greedy accuracy)
+  limit_val_batches: 4
+  gradient_clip_val: 1.0
+
+callbacks:
+  vqa_retention: null           # that callback scores a policy's backbone; pretraining scores itself
+  exact_resume: null            # its loaders are the policy datamodule's
+  model_checkpoint:
+    every_n_train_steps: 500
+    save_top_k: 1               # a checkpoint is ~10 MB; keep the newest (plus last.ckpt)
 
 pretrain:
   corpus_dir: data/vqa          # relative to the launch directory; generated when absent
   generate: true                # build the corpus with anchoralign.data.vqa.collect_vqa if missing
-  n_scenes: 6000
+  n_scenes: 16000               # 15,000 train / 1,000 held-out scenes (~6 min to render at 128 px)
   corpus_seed: 0
-  image_size: 64
-  heldout_fraction: 0.1
+  image_size: 128               # 64 px objects are ~5 px blobs; at 128 a mug's handle shows
+  heldout_fraction: 0.0625
   train_split: train
   eval_split: heldout
   max_train_items: null
   max_eval_items: null
   num_cameras: 2
-  patch_size: 8                 # towers' patch (a fresh model only; init_from keeps its own)
+  patch_size: 16                # towers' patch in image pixels: an 8x8 grid, 64 LM tokens per image
+  conv_stem: [16, 32, 64]       # conv stages before each tower (stride 8): the towers patchify a 16x16 map
+  coord_channels: true          # x, y channels into the stem (the tokens carry where they are)
   projector_merge: 1            # k x k patch merger before the projector; patch 4 + merge 2 keeps 64 tokens/image
   scenes_per_batch: 8          # a batch is 8 scenes x ~19 questions, packed one sequence per scene
   eval_batch_size: 128
   max_eval_questions: null
   lr: 1.0e-3                    # at 3e-3 the vision-needle probe stayed at chance (benchmarks/vision_needle.py)
-  vision_lr_scale: 0.1          # towers + projector train at 0.1x the LM's lr (same reason)
-  patch_loss_weight: 0.0        # > 0: dense per-patch colour/kind targets on the projected patches (corpus v2)
+  vision_lr_scale: 0.3          # stage 2: towers + projector at 0.3x (the dense terms keep the projector in place)
+  patch_loss_weight: 1.0        # dense per-patch colour / kind / 3-D position targets on the projected patches
+  geometry_loss_weight: 1.0     # the 3-D position + height term's weight inside the dense loss
+  tower_steps: 3000             # stage 1: the dense targets alone (the LM does not run; ~4 steps/s)
   loss_weighting: question      # per-question mean: a caption weighs as much as a one-word answer
   weight_decay: 0.01
   warmup_steps: 60
-  max_steps: 2400               # ~24 min on one CPU thread
-  max_time_min: 45              # safety cap on a shared CPU (the schedule assumes max_steps)
-  grad_clip: 1.0
-  val_every: 300                # steps between validation passes (loss + greedy accuracy)
-  val_batches: 4
+  max_time_min: 80              # safety cap on a shared CPU (the schedule assumes trainer.max_steps)
   val_generate_items: 256
-  accelerator: cpu              # auto: a GPU when there is one (the same recipe, minutes instead of hours)
   num_threads: 1               # on a shared 2-core CPU one thread is ~10x faster than two (no barrier stalls)
   progress: true
   install: false

@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from anchoralign.sim.tabletop.env import SEG_GRIPPER, SEG_PLATE
+from anchoralign.sim.tabletop.scene import SHAPE_GEOMETRY, TABLE_TOP_Z, VQA_REGION
 from anchoralign.sim.tabletop.vocabulary import COLOURS, SHAPES
 
 PATCH_COLOURS: tuple[str, ...] = ("none",) + COLOURS
@@ -31,48 +32,95 @@ def _patch_pixels(seg: np.ndarray, grid: int) -> np.ndarray:
     return seg.reshape(grid, p, grid, p).transpose(0, 2, 1, 3).reshape(grid * grid, p * p)
 
 
+def _patch_owners(seg: np.ndarray, grid: int, min_fraction: float) -> np.ndarray:
+    """The instance label covering most of each patch (0 when none covers min_fraction of it): int [grid^2]."""
+    patches = _patch_pixels(seg, grid)
+    labels = [int(v) for v in np.unique(patches) if v != 0]
+    owner = np.zeros(grid * grid, np.int64)
+    if labels:
+        counts = np.stack([(patches == v).sum(1) for v in labels], 1)  # [P, n_labels]
+        keep = counts.max(1) >= max(1, math.ceil(min_fraction * patches.shape[1]))
+        owner[keep] = np.asarray(labels)[counts.argmax(1)[keep]]
+    return owner
+
+
+def _object_of(v: int, objects: list) -> dict:
+    if v - 1 >= len(objects):
+        raise ValueError(f"instance label {v} names object slot {v - 1}, but the scene has {len(objects)} objects")
+    return objects[v - 1]
+
+
 def patch_targets(seg: np.ndarray, scene: dict, grid: int, min_fraction: float = 0.0625) -> tuple[np.ndarray, np.ndarray]:
     """Instance labels uint8 [H, W] of one camera + its scene dict -> (colour ids, kind ids), each
     int64 [grid * grid] in row-major patch order (the towers' order)."""
-    patches = _patch_pixels(seg, grid)
-    p2 = patches.shape[1]
-    labels = [int(v) for v in np.unique(patches) if v != 0]
+    owner = _patch_owners(seg, grid, min_fraction)
     colour = np.zeros(grid * grid, np.int64)
     kind = np.zeros(grid * grid, np.int64)
-    if not labels:
-        return colour, kind
-    counts = np.stack([(patches == v).sum(1) for v in labels], 1)  # [P, n_labels]
-    best = counts.argmax(1)
-    keep = counts.max(1) >= max(1, math.ceil(min_fraction * p2))
-    objects = scene["objects"]
-    for j, v in enumerate(labels):
-        sel = keep & (best == j)
+    for v in np.unique(owner[owner > 0]).tolist():
+        sel = owner == v
         if v == SEG_GRIPPER:
             kind[sel] = _KIND_ID["gripper"]
         elif v >= SEG_PLATE:
             kind[sel] = _KIND_ID["plate"]
-        elif v - 1 < len(objects):
-            o = objects[v - 1]
-            colour[sel], kind[sel] = _COLOUR_ID[o["colour"]], _KIND_ID[o["shape"]]
         else:
-            raise ValueError(f"instance label {v} names object slot {v - 1}, but the scene has {len(objects)} objects")
+            o = _object_of(v, scene["objects"])
+            colour[sel], kind[sel] = _COLOUR_ID[o["colour"]], _KIND_ID[o["shape"]]
     return colour, kind
 
 
+# Normalisation of the geometry targets: the VQA region's centre and half extent in x and y (metres),
+# heights above the table top in units of 10 cm.
+_REGION_CENTRE = np.array([(lo + hi) / 2 for lo, hi in VQA_REGION])
+_REGION_HALF = np.array([(hi - lo) / 2 for lo, hi in VQA_REGION])
+GEOMETRY_DIMS = ("x", "y", "z", "height")
+
+
+def patch_geometry(seg: np.ndarray, scene: dict, grid: int, min_fraction: float = 0.0625) -> tuple[np.ndarray, np.ndarray]:
+    """Where the thing each patch shows is, in the world: (float32 [grid^2, 4], bool mask [grid^2]).
+
+    Columns (GEOMETRY_DIMS): the object's centre x, y in the robot's frame (normalised to the VQA
+    region, so [-1, 1] inside it), its centre height and its height above the table (in 10 cm). The
+    plate is its centre at the table top; the gripper is `scene["eef_pos"]` (corpus version >= 3),
+    height 0. Patches that show nothing labelled (table, arm links, background) are masked out.
+    These targets put the 3-D position into each token, so "is the red mug left of the can ?"
+    compares two numbers the tokens carry instead of a perspective the LM must learn."""
+    owner = _patch_owners(seg, grid, min_fraction)
+    out = np.zeros((grid * grid, len(GEOMETRY_DIMS)), np.float32)
+    objects, plates = scene["objects"], scene.get("plates", [])
+    for v in np.unique(owner[owner > 0]).tolist():
+        if v == SEG_GRIPPER:
+            if "eef_pos" not in scene:
+                raise ValueError("the scene has no eef_pos (VQA corpus version < 3): regenerate the corpus with "
+                                 "`python collect.py kind=vqa overwrite=true`")
+            (x, y, z), h = scene["eef_pos"], 0.0
+        elif v >= SEG_PLATE:
+            (x, y), z, h = plates[v - SEG_PLATE]["xy"], TABLE_TOP_Z, 0.0
+        else:
+            o = _object_of(v, objects)
+            h = SHAPE_GEOMETRY[o["shape"]].height * float(o.get("scale", 1.0))
+            (x, y), z = o["xy"], TABLE_TOP_Z + h / 2
+        xy = (np.array([x, y]) - _REGION_CENTRE) / _REGION_HALF
+        out[owner == v] = [xy[0], xy[1], (z - TABLE_TOP_Z) / 0.1, h / 0.1]
+    return out, owner > 0
+
+
 def object_patch_weights(seg: np.ndarray, scene: dict, grid: int, max_objects: int = 8,
-                         min_pixels: int = 6) -> tuple[np.ndarray, np.ndarray]:
+                         min_pixels: int = 6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per object, the share of its visible pixels in each patch: (weights float32 [max_objects,
-    grid * grid], shape ids int64 [max_objects] into SHAPES, -100 for absent or < min_pixels
-    visible). `weights @ patch_features` pools an object's patches (the towers' shape probe)."""
+    grid * grid], shape ids int64 [max_objects] into SHAPES, colour ids int64 [max_objects] into
+    COLOURS; ids -100 for absent or < min_pixels visible). `weights @ patch_features` pools an
+    object's patches (the towers' object probe)."""
     patches = _patch_pixels(seg, grid)
     objects = scene["objects"]
     if len(objects) > max_objects:
         raise ValueError(f"scene has {len(objects)} objects, more than max_objects={max_objects}")
     weights = np.zeros((max_objects, grid * grid), np.float32)
     labels = np.full(max_objects, -100, np.int64)
+    colours = np.full(max_objects, -100, np.int64)
     for k, o in enumerate(objects):
         count = (patches == k + 1).sum(1).astype(np.float32)
         if count.sum() >= min_pixels:
             weights[k] = count / count.sum()
             labels[k] = SHAPES.index(o["shape"])
-    return weights, labels
+            colours[k] = COLOURS.index(o["colour"])
+    return weights, labels, colours

@@ -1,12 +1,22 @@
 """Pretraining of the tiny VLM on the embedded world's VQA/caption corpus.
 
-`python train.py +experiment=pretrain_vlm` -> `run_pretrain(cfg)`: builds the tiny Prismatic-style
-composite from random weights, trains the whole network with the next-token loss on the answers
-(captions are answers to a describe-question; with `pretrain.patch_loss_weight > 0` also a dense
-per-patch colour/kind loss on the projected patches, from the corpus's instance labels), logs to
-TensorBoard in `<run>/tb`, scores the held-out split, and writes a self-contained backbone folder
-`<run>/export/backbone` (config.json, model.safetensors, tokenizer/) that `load_tiny_vlm(path)` reads.
-With `pretrain.install: true` the folder is also copied to `src/anchoralign/assets/tiny_vlm/`
+`python train.py +experiment=pretrain_vlm` -> `run_pretrain(cfg)`: renders the corpus when absent,
+builds the tiny Prismatic-style composite from random weights (conv-stem towers by default) and
+trains it in two stages inside one Trainer run (the shared `trainer`, `callbacks` and `logger`
+groups, so it checkpoints to `<run>/checkpoints/last.ckpt` and an interrupted run resumes):
+
+1. `pretrain.tower_steps` steps of dense vision supervision only: from the corpus's per-pixel
+   instance labels every LM-input patch learns the colour and kind of what it shows and that
+   thing's 3-D position and height (`data/vqa_patches.py`); the LM does not run. This is a
+   detector's pretraining in miniature; the next-token loss alone taught from-scratch towers shape
+   far too slowly (README, "The tiny VLM").
+2. the next-token loss on the answers (captions are answers to a describe-question), with the dense
+   terms kept at `pretrain.patch_loss_weight`, the LM warming up from zero and the vision side at
+   `vision_lr_scale` x lr.
+
+It logs to TensorBoard in `<run>/tb`, scores the held-out split, and writes a self-contained backbone
+folder `<run>/export/backbone` (config.json, model.safetensors, tokenizer/) that `load_tiny_vlm(path)`
+reads. With `pretrain.install: true` the folder is also copied to `src/anchoralign/assets/tiny_vlm/`
 (what `backbone=tiny_vlm` loads).
 """
 
@@ -16,6 +26,7 @@ import json
 import math
 import shutil
 import time
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +37,12 @@ from torch import nn
 from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset
 
+from hydra.utils import instantiate
+
 from anchoralign.data.schema import CAMERAS
 from anchoralign.evaluation.vqa import VQAExample, images_to_tensor, open_corpus, score_examples
+from anchoralign.training.resume import resolve_ckpt_path
+from anchoralign.training.train_policy import instantiate_named
 
 
 def resolve_path(p: str | Path) -> Path:
@@ -62,6 +77,12 @@ def run_dir_from_cfg(cfg) -> Path:
     return out
 
 
+# Dense vision targets of a scene (data/vqa_patches.py), [scenes, cameras * grid^2 (, 4)] per patch and
+# [scenes, cameras, 8 objects (, grid^2)] per object.
+DENSE_KEYS = ("patch_colour", "patch_kind", "patch_geometry", "patch_geometry_mask", "object_weights", "object_shape",
+              "object_colour")
+
+
 class SceneQADataset(Dataset):
     """The corpus in memory, one entry per scene: uint8 images (small at 64x64) and its questions.
 
@@ -85,17 +106,23 @@ class SceneQADataset(Dataset):
         self.images = torch.stack([images[s] for s in self.scene_ids])
         self.qas = [by_scene[s] for s in self.scene_ids]
         # dense vision targets [scenes, cameras * grid^2] (data/vqa_patches.py), when asked for
-        self.patch_colour = self.patch_kind = None
+        self.dense: dict[str, torch.Tensor] = {}
         if patch_grid:
-            from anchoralign.data.vqa_patches import patch_targets
+            from anchoralign.data.vqa_patches import object_patch_weights, patch_geometry, patch_targets
 
-            cols, kinds = [], []
+            cols: dict[str, list[np.ndarray]] = {k: [] for k in DENSE_KEYS}
             for sid in self.scene_ids:
                 seg, scene = corpus.segmentation(sid), corpus.scene(sid)
-                per_cam = [patch_targets(seg[c], scene, patch_grid) for c in CAMERAS]
-                cols.append(np.concatenate([c for c, _ in per_cam]))
-                kinds.append(np.concatenate([k for _, k in per_cam]))
-            self.patch_colour, self.patch_kind = torch.from_numpy(np.stack(cols)), torch.from_numpy(np.stack(kinds))
+                per_cam = [(patch_targets(seg[c], scene, patch_grid), patch_geometry(seg[c], scene, patch_grid),
+                            object_patch_weights(seg[c], scene, patch_grid)) for c in CAMERAS]
+                for key, pick in (("patch_colour", lambda t: t[0][0]), ("patch_kind", lambda t: t[0][1]),
+                                  ("patch_geometry", lambda t: t[1][0]), ("patch_geometry_mask", lambda t: t[1][1])):
+                    cols[key].append(np.concatenate([pick(t) for t in per_cam]))
+                # objects per camera: pooling weights over that camera's patches, shape and colour ids
+                cols["object_weights"].append(np.stack([t[2][0] for t in per_cam]))
+                cols["object_shape"].append(np.stack([t[2][1] for t in per_cam]))
+                cols["object_colour"].append(np.stack([t[2][2] for t in per_cam]))
+            self.dense = {k: torch.from_numpy(np.stack(v)) for k, v in cols.items()}
 
     def __len__(self) -> int:
         return len(self.scene_ids)
@@ -112,8 +139,7 @@ class SceneQADataset(Dataset):
         batch = {"images": self.images[ix].float().div(255.0),
                  "questions": [[q for q, _, _ in self.qas[i]] for i in idx],
                  "answers": [[a for _, a, _ in self.qas[i]] for i in idx]}
-        if self.patch_colour is not None:
-            batch["patch_colour"], batch["patch_kind"] = self.patch_colour[ix], self.patch_kind[ix]
+        batch.update({k: v[ix] for k, v in self.dense.items()})
         return batch
 
     def examples(self, limit: int | None = None) -> list[VQAExample]:
@@ -127,27 +153,43 @@ class SceneQADataset(Dataset):
         return out
 
 
-# Parameter-name prefixes of the vision side (towers + projector), which trains at lr * vision_lr_scale.
-VISION_SIDE = ("vision_backbone.", "projector.")
+# Parameter-name prefixes of the vision side (towers + projector, and pretraining's dense read-outs),
+# which trains at lr * vision_lr_scale once the LM trains.
+VISION_SIDE = ("vision_backbone.", "projector.", "patch_heads.")
 
 
 class VLMPretrainModule(L.LightningModule):
+    """The tiny VLM's two pretraining stages (module docstring) as one LightningModule."""
+
     def __init__(self, backbone, lr: float = 1e-3, weight_decay: float = 0.01, warmup_steps: int = 100,
                  max_steps: int = 3000, min_lr_ratio: float = 0.05, loss_weighting: str = "token",
-                 vision_lr_scale: float = 1.0, patch_loss_weight: float = 0.0):
+                 vision_lr_scale: float = 1.0, patch_loss_weight: float = 0.0, tower_steps: int = 0,
+                 geometry_loss_weight: float = 1.0):
         super().__init__()
         if not vision_lr_scale > 0:
             raise ValueError(f"pretrain.vision_lr_scale must be > 0, got {vision_lr_scale}")
         if not patch_loss_weight >= 0:
             raise ValueError(f"pretrain.patch_loss_weight must be >= 0, got {patch_loss_weight}")
-        self.patch_loss_weight = patch_loss_weight
+        if not 0 <= tower_steps < max_steps:
+            raise ValueError(f"pretrain.tower_steps={tower_steps} must be in [0, max_steps={max_steps})")
+        if tower_steps and not patch_loss_weight > 0:
+            raise ValueError("pretrain.tower_steps > 0 trains the towers on the dense targets alone: set pretrain.patch_loss_weight > 0")
+        self.patch_loss_weight, self.geometry_loss_weight = patch_loss_weight, geometry_loss_weight
+        self.tower_steps = int(tower_steps)
         if patch_loss_weight > 0:
-            # linear read-outs of the projected patches (the LM's vision inputs); not exported
-            from anchoralign.data.vqa_patches import PATCH_COLOURS, PATCH_KINDS
+            # read-outs of the projected patches (the LM's vision inputs); not exported
+            from anchoralign.data.vqa_patches import GEOMETRY_DIMS, PATCH_COLOURS, PATCH_KINDS
 
             d = backbone.hidden_size
+            from anchoralign.sim.tabletop.vocabulary import COLOURS, SHAPES
+
             self.patch_heads = nn.ModuleDict({"colour": nn.Linear(d, len(PATCH_COLOURS)),
-                                              "kind": nn.Linear(d, len(PATCH_KINDS))})
+                                              "kind": nn.Linear(d, len(PATCH_KINDS)),
+                                              "geometry": nn.Linear(d, len(GEOMETRY_DIMS)),
+                                              # each object's pooled patches name its shape and colour (the
+                                              # towers' object probe, as a loss)
+                                              "object_shape": nn.Linear(d, len(SHAPES)),
+                                              "object_colour": nn.Linear(d, len(COLOURS))})
         self.vision_lr_scale = vision_lr_scale
         self.loss_weighting = loss_weighting
         self.backbone = backbone
@@ -155,65 +197,97 @@ class VLMPretrainModule(L.LightningModule):
         self.warmup_steps, self.max_steps, self.min_lr_ratio = warmup_steps, max_steps, min_lr_ratio
         self.val_examples: list[VQAExample] = []
 
-    def _losses(self, batch, weighting: str) -> tuple[torch.Tensor, dict[str, tuple[torch.Tensor, torch.Tensor]]]:
-        """(answer loss, {patch term: (loss, accuracy)}); the towers run once for both."""
+    def in_tower_stage(self) -> bool:
+        return self.global_step < self.tower_steps
+
+    def _losses(self, batch, weighting: str, answer: bool = True):
+        """(answer loss or None, {dense term: (loss, accuracy or None)}); the towers run once for both."""
         patches = self.backbone.embed_images(batch["images"])
-        answer = self.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"],
-                                                  weighting=weighting, patches=patches)
+        loss = (self.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"],
+                                                 weighting=weighting, patches=patches) if answer else None)
         terms = {}
         if self.patch_loss_weight > 0:
             if "patch_kind" not in batch:
-                raise ValueError("pretrain.patch_loss_weight > 0 needs a corpus with segmentation (format version >= 2)")
-            for name, head in self.patch_heads.items():
-                logits, tgt = head(patches).flatten(0, 1), batch[f"patch_{name}"].flatten()
-                terms[name] = (F.cross_entropy(logits, tgt), (logits.argmax(-1) == tgt).float().mean())
-        return answer, terms
+                raise ValueError("pretrain.patch_loss_weight > 0 needs a corpus with segmentation (format version >= 3)")
+            for name in ("colour", "kind"):
+                logits, tgt = self.patch_heads[name](patches).flatten(0, 1), batch[f"patch_{name}"].flatten()
+                fg = batch["patch_kind"].flatten() > 0  # accuracy on patches that show something (most show table)
+                acc = (logits.argmax(-1) == tgt)[fg].float().mean() if bool(fg.any()) else None
+                terms[name] = (F.cross_entropy(logits, tgt), acc)
+            b, n = batch["object_weights"].shape[:2]
+            pooled = batch["object_weights"] @ patches.reshape(b, n, -1, patches.shape[-1])  # [B, cams, 8, d]
+            for name in ("object_shape", "object_colour"):
+                tgt = batch[name].flatten()
+                logits = self.patch_heads[name](pooled).flatten(0, 2)
+                seen = tgt >= 0
+                if bool(seen.any()):
+                    terms[name] = (F.cross_entropy(logits[seen], tgt[seen]),
+                                   (logits[seen].argmax(-1) == tgt[seen]).float().mean())
+            mask = batch["patch_geometry_mask"]
+            if bool(mask.any()):
+                pred = self.patch_heads["geometry"](patches)[mask]
+                terms["geometry"] = (self.geometry_loss_weight * F.smooth_l1_loss(pred, batch["patch_geometry"][mask], beta=0.1),
+                                     None)
+        return loss, terms
 
     def _log_step(self, prefix: str, batch, answer, terms) -> torch.Tensor:
         n = sum(len(q) for q in batch["questions"])
-        total = answer + self.patch_loss_weight * sum((loss for loss, _ in terms.values()), answer.new_zeros(()))
+        dense = sum((loss for loss, _ in terms.values()), torch.zeros((), device=self.device))
+        total = self.patch_loss_weight * dense + (answer if answer is not None else 0.0)
         self.log(f"{prefix}/loss", total, prog_bar=True, batch_size=n)
-        if terms:
+        if answer is not None:
             self.log(f"{prefix}/answer_loss", answer, batch_size=n)
-            for name, (loss, acc) in terms.items():
-                self.log(f"{prefix}/patch_{name}_loss", loss, batch_size=n)
+        for name, (loss, acc) in terms.items():
+            self.log(f"{prefix}/patch_{name}_loss", loss, batch_size=n)
+            if acc is not None:
                 self.log(f"{prefix}/patch_{name}_acc", acc, batch_size=n, prog_bar=prefix == "val")
+        if prefix == "train":
+            self.log("train/stage", 1.0 if self.in_tower_stage() else 2.0, batch_size=n)
         return total
 
     def training_step(self, batch, _idx):
-        return self._log_step("train", batch, *self._losses(batch, self.loss_weighting))
+        tower_stage = self.in_tower_stage()
+        return self._log_step("train", batch, *self._losses(batch, self.loss_weighting, answer=not tower_stage))
 
     def validation_step(self, batch, _idx):
-        self._log_step("val", batch, *self._losses(batch, "token"))
+        self._log_step("val", batch, *self._losses(batch, "token", answer=not self.in_tower_stage()))
 
     def on_validation_epoch_end(self):
-        if self.val_examples and not self.trainer.sanity_checking:
+        if self.val_examples and not self.trainer.sanity_checking and not self.in_tower_stage():
             s = score_examples(self.backbone, self.val_examples, split="val", progress=False)
             self.log("val/accuracy", s.accuracy, prog_bar=True)
             for t, (a, _) in s.per_type.items():
                 self.log(f"val/acc_{t}", a)
 
+    def lr_factor(self, step: int, vision: bool) -> float:
+        """Multiplier of `lr` at `step`. Vision side: warmup, full lr through the tower stage, then
+        vision_lr_scale x a cosine to min_lr_ratio. LM: zero through the tower stage (it does not run),
+        then warmup and the same cosine over the remaining steps."""
+        s0 = self.tower_steps
+        if not vision and step < s0:
+            return 0.0
+        warm = min(1.0, (step - (0 if vision else s0) + 1) / max(1, self.warmup_steps))
+        if step < s0:
+            return warm
+        t = min(1.0, (step - s0) / max(1, self.max_steps - s0))
+        cos = self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+        return warm * cos * (self.vision_lr_scale if vision else 1.0)
+
     def configure_optimizers(self):
-        # groups: (vision side?, decayed?); towers + projector train at lr * vision_lr_scale. At full lr
-        # the randomly initialised projector washes the image signal out before the LM has learnt to
-        # attend to it; the LM then stays near chance (benchmarks/vision_needle.py, trainable_towers).
+        # groups: (vision side?, decayed?). Once the LM trains, towers + projector run at lr * vision_lr_scale:
+        # at full lr a randomly initialised projector washed the image signal out before the LM had
+        # learnt to attend to it (benchmarks/vision_needle.py, trainable_towers).
         groups: dict[tuple[bool, bool], list] = {}
         for n, p in self.named_parameters():
             n = n.removeprefix("backbone.")
             if p.requires_grad:
                 decayed = not (p.dim() < 2 or "norm" in n or "embed" in n)
                 groups.setdefault((n.startswith(VISION_SIDE), decayed), []).append(p)
-        opt = torch.optim.AdamW([{"params": ps, "weight_decay": self.weight_decay if dec else 0.0,
-                                  "lr": self.lr * (self.vision_lr_scale if vis else 1.0)}
-                                 for (vis, dec), ps in sorted(groups.items())], lr=self.lr)
-
-        def schedule(step: int) -> float:  # linear warmup, cosine to min_lr_ratio
-            if step < self.warmup_steps:
-                return (step + 1) / self.warmup_steps
-            t = min(1.0, (step - self.warmup_steps) / max(1, self.max_steps - self.warmup_steps))
-            return self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
-
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": torch.optim.lr_scheduler.LambdaLR(opt, schedule),
+        keys = sorted(groups)
+        opt = torch.optim.AdamW([{"params": groups[k], "weight_decay": self.weight_decay if k[1] else 0.0, "lr": self.lr}
+                                 for k in keys], lr=self.lr)
+        lambdas = [(lambda step, vis=vis: self.lr_factor(step, vis)) for vis, _ in keys]
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": torch.optim.lr_scheduler.LambdaLR(opt, lambdas),
                                                    "interval": "step"}}
 
 
@@ -265,8 +339,11 @@ def run_pretrain(cfg) -> dict:
 
         backbone = PrismaticBackbone.from_pretrained(resolve_path(pc.init_from)).train()
     else:
-        backbone = build_tiny_vlm(seed=seed, num_cameras=int(pc.get("num_cameras", 2)),
-                                  patch_size=int(pc.get("patch_size", 8)), projector_merge=int(pc.get("projector_merge", 1)))
+        stem = pc.get("conv_stem")
+        backbone = build_tiny_vlm(seed=seed, num_cameras=int(pc.get("num_cameras", 2)), image_size=int(pc.get("image_size", 64)),
+                                  patch_size=int(pc.get("patch_size", 8)), projector_merge=int(pc.get("projector_merge", 1)),
+                                  conv_stem=[int(w) for w in stem] if stem else None,
+                                  coord_channels=bool(pc.get("coord_channels", False)))
     patch_w = float(pc.get("patch_loss_weight", 0.0))
     # the dense targets live on the LM's vision-token grid (after any patch merge)
     grid = math.isqrt(backbone.num_vision_tokens // backbone.num_cameras) if patch_w > 0 else None
@@ -274,24 +351,28 @@ def run_pretrain(cfg) -> dict:
     val = _load_split(corpus, pc.eval_split, pc.get("max_eval_items"), grid)
     print(f"[pretrain_vlm] corpus {corpus}: {train.num_questions} train questions ({len(train)} scenes), "
           f"{val.num_questions} {pc.eval_split} questions ({len(val)} scenes)")
+    max_steps = int(cfg.trainer.max_steps)
     module = VLMPretrainModule(backbone, lr=float(pc.lr), weight_decay=float(pc.weight_decay),
-                               warmup_steps=int(pc.warmup_steps), max_steps=int(pc.max_steps),
+                               warmup_steps=int(pc.warmup_steps), max_steps=max_steps,
                                loss_weighting=str(pc.get("loss_weighting", "token")),
-                               vision_lr_scale=float(pc.get("vision_lr_scale", 1.0)), patch_loss_weight=patch_w)
+                               vision_lr_scale=float(pc.get("vision_lr_scale", 1.0)), patch_loss_weight=patch_w,
+                               tower_steps=int(pc.get("tower_steps", 0)),
+                               geometry_loss_weight=float(pc.get("geometry_loss_weight", 1.0)))
     module.val_examples = val.examples(int(pc.get("val_generate_items", 256)))
     g = torch.Generator().manual_seed(seed)
     train_dl = DataLoader(train, batch_size=int(pc.scenes_per_batch), shuffle=True, drop_last=True, generator=g,
                           collate_fn=train.collate, num_workers=0)
     val_dl = DataLoader(val, batch_size=int(pc.scenes_per_batch), shuffle=False, collate_fn=val.collate, num_workers=0)
-    trainer = L.Trainer(
-        max_steps=int(pc.max_steps), accelerator=str(pc.get("accelerator", "cpu")), devices=1, logger=TensorBoardLogger(str(run), name="tb", version=""),
-        enable_checkpointing=False, val_check_interval=min(int(pc.val_every), len(train_dl)),
-        check_val_every_n_epoch=None, limit_val_batches=int(pc.get("val_batches", 4)), log_every_n_steps=10,
-        gradient_clip_val=float(pc.get("grad_clip", 1.0)), enable_progress_bar=bool(pc.get("progress", True)),
-        deterministic=False, num_sanity_val_steps=0,
-        max_time={"minutes": float(pc.max_time_min)} if pc.get("max_time_min") else None,
-    )
-    trainer.fit(module, train_dl, val_dl)
+    # the shared trainer, callbacks and logger groups (conf/experiment/pretrain_vlm.yaml sets their sizes)
+    callbacks = instantiate_named(cfg.get("callbacks"))
+    loggers = instantiate_named(cfg.get("logger"))
+    trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False,
+                                     val_check_interval=min(int(cfg.trainer.val_check_interval), len(train_dl)),
+                                     max_time=timedelta(minutes=float(pc.max_time_min)) if pc.get("max_time_min") else None)
+    trainer.fit(module, train_dl, val_dl, ckpt_path=resolve_ckpt_path(cfg, run))
+    ckpt_cbs = [c for c in callbacks if isinstance(c, L.pytorch.callbacks.ModelCheckpoint) and c.dirpath]
+    if ckpt_cbs:  # the final state, whatever step the periodic saves stopped at
+        trainer.save_checkpoint(str(Path(ckpt_cbs[0].dirpath) / "last.ckpt"))
     train_s = time.perf_counter() - t0
 
     backbone.eval()
@@ -306,7 +387,8 @@ def run_pretrain(cfg) -> dict:
                "per_type": {t: a for t, (a, _) in score.per_type.items()}, "eval_questions": score.n,
                "per_group": {g: a for g, (a, _) in score.per_group.items()},
                "accuracy_without_caption": res.summary["accuracy_without_caption"],
-               "train_questions": train.num_questions, "train_scenes": len(train), "steps": int(trainer.global_step), "wall_time_s": time.perf_counter() - t0,
+               "train_questions": train.num_questions, "train_scenes": len(train), "steps": int(trainer.global_step),
+               "tower_steps": module.tower_steps, "wall_time_s": time.perf_counter() - t0,
                "train_time_s": train_s, "threads": torch.get_num_threads()}
     (run / "metrics.json").write_text(json.dumps(metrics, indent=2))
     if pc.get("install", False):

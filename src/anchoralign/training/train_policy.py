@@ -37,7 +37,7 @@ def output_dir(cfg: DictConfig) -> Path:
     return Path(str(d)).resolve()
 
 
-def _instantiate_dict(node: DictConfig | None) -> list:
+def instantiate_named(node: DictConfig | None) -> list:
     """A dict of named `_target_` nodes (callbacks, loggers) -> instances; null entries are skipped."""
     out = []
     if not node:
@@ -89,9 +89,10 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     # --- data (collected on first use) ---------------------------------------------------
     t0 = time.perf_counter()
     datamodule = instantiate(cfg.data)
-    datamodule.prepare_data()
+    datamodule.prepare_data()  # collects the embedded demos when the dataset is absent
+    t_collect = time.perf_counter() - t0
     datamodule.setup("fit")
-    t_data = time.perf_counter() - t0
+    t_data = time.perf_counter() - t0 - t_collect
     sample = datamodule.train_set[0]
     K_data = int(sample.actions.shape[0])
 
@@ -118,8 +119,8 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
              n_total / 1e6, n_train / 1e6, policy.finetune, type(policy.action_head).__name__, objective)
 
     # --- fit ------------------------------------------------------------------------------
-    callbacks = _instantiate_dict(cfg.get("callbacks"))
-    loggers = _instantiate_dict(cfg.get("logger"))
+    callbacks = instantiate_named(cfg.get("callbacks"))
+    loggers = instantiate_named(cfg.get("logger"))
     trainer: pl.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
     from anchoralign.training.resume import resolve_ckpt_path
 
@@ -144,7 +145,7 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
         "global_step": int(trainer.global_step),
         "final": losses,
         "params": {"total": n_total, "trainable": n_train},
-        "time_s": {"data": round(t_data, 1), "train": round(t_train, 1)},
+        "time_s": {"collect": round(t_collect, 1), "data": round(t_data, 1), "train": round(t_train, 1)},
         "export_dir": str(export_dir),
         "checkpoint": str(Path(ckpt_cbs[0].dirpath) / "last.ckpt") if ckpt_cbs else None,
         "config_digest": config_digests(cfg),  # lets a re-run recognise this finished run (training/completion.py)
@@ -170,6 +171,10 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     metrics["time_s"]["total"] = round(time.perf_counter() - t_start, 1)
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
     log.info("metrics: %s", json.dumps({k: metrics[k] for k in ("final", "time_s")}, default=str))
+    # where the time went (collection happens only when the dataset was absent)
+    other = metrics["time_s"]["total"] - sum(v for k, v in metrics["time_s"].items() if k != "total")
+    log.info("time: " + ", ".join(f"{k} {v:.0f} s" for k, v in metrics["time_s"].items() if k != "total")
+             + f", other {other:.0f} s (model build, export), total {metrics['time_s']['total']:.0f} s")
     if "eval" in metrics:
         log.info("evaluation: %s", json.dumps(metrics["eval"], default=str))
     return metrics
