@@ -12,11 +12,12 @@ n_episodes: 100       # successful episodes to keep (demos); = data/tabletop.yam
 n_scenes: 2000        # scenes to render (vqa)
 out: null             # null: <checkout>/data/tabletop (demos) or <checkout>/data/vqa (vqa)
 seed: 0
-image_size: 64
+image_size: 128       # the embedded world's frames (the tiny VLM sees 128 px)
 overwrite: false      # true replaces a non-empty out
 max_steps: 150        # episode step limit (demos)
 max_tries: null       # demos: attempts before giving up; null = 2 * n_episodes + 10
 heldout_fraction: 0.1 # vqa: share of scenes in the held-out split
+workers: 2            # demos: expert processes (the parent encodes and writes); same dataset for any count
 codec: av1            # av1 (libsvtav1, LeRobot's default) | h264 (libx264)
 crf: 20               # video quality (lower = better); LeRobot's default is 30
 progress: true

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import anchoralign.sim.tabletop as tabletop
-from anchoralign.data.collect import EPISODE_SEED_STRIDE, SUMMARY_FILE, collect_demos
+from anchoralign.data.collect import EPISODE_SEED_STRIDE, SUMMARY_FILE, CollectConfigError, collect_demos
 from anchoralign.data.lerobot import layout as L
 from anchoralign.data.lerobot.check import check_dataset
 from anchoralign.data.lerobot.reader import LeRobotSource
@@ -143,3 +143,18 @@ def test_stale_temp_dir_of_a_killed_writer_is_removed(tmp_path):
     (stale / "meta").mkdir(parents=True)
     write_synthetic_dataset(tmp_path / "d", n_episodes=1, image_size=16)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+
+
+@pytest.mark.slow
+def test_worker_processes_collect_the_same_dataset(tmp_path):
+    """workers=2 runs the expert in spawned processes; the kept episodes, their order and contents are
+    those of the in-process collection (each episode depends on its seed only)."""
+    one = collect_demos(n_episodes=2, out=tmp_path / "one", seed=0, image_size=32, progress=False)
+    two = collect_demos(n_episodes=2, out=tmp_path / "two", seed=0, image_size=32, progress=False, workers=2)
+    assert one.kept_seeds == two.kept_seeds and one.frames == two.frames
+    a, b = LeRobotSource(tmp_path / "one"), LeRobotSource(tmp_path / "two")
+    for e in range(2):
+        assert a.instruction(e) == b.instruction(e)
+        np.testing.assert_array_equal(a.actions(e), b.actions(e))
+    with pytest.raises(CollectConfigError, match="workers must be a positive integer"):
+        collect_demos(n_episodes=1, out=tmp_path / "bad", workers=0)

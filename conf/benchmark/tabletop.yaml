@@ -3,7 +3,7 @@ name: tabletop
 description: clean pick-and-place scenes from the demo distribution
 env:
   _target_: anchoralign.sim.perturbations.tabletop.make_tabletop_env
-  image_size: 64
+  image_size: 128         # the tiny VLM sees 128 px (its towers; README "The tiny VLM")
   max_steps: 200          # policy steps; the expert needs <= 150
   split: train
   n_objects: [3, 4]

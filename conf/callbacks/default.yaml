@@ -25,3 +25,4 @@ vqa_retention:                  # held-out VQA accuracy of the backbone during f
     split: heldout
     max_items: 300              # questions per scoring (a few seconds on a CPU)
     generate_scenes: 300        # render a small corpus when the folder is missing (~15 s)
+    generate_image_size: 128    # at the tiny VLM's input size

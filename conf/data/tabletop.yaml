@@ -17,7 +17,7 @@ num_workers: 2             # 2 cores: two persistent workers decode + augment
 val_num_workers: 1
 val_fraction: 0.1          # split by episode, seeded
 seed: ${oc.select:seed,0}  # follows the run's seed (split and shuffling)
-image_size: null           # null keeps the dataset's (64)
+image_size: null           # null keeps the dataset's (128 as collected)
 norm_stats: compute        # compute | stats_json | PATH to a NormStats JSON
 augment:                   # VLA-Adapter's; train split only. `data.augment=null` disables.
   _target_: anchoralign.data.transforms.ImageAugment
@@ -31,4 +31,5 @@ collect:                   # used only when root holds no dataset
   # (python -m anchoralign.benchmarks.privileged_bc): 50 would cap any policy below the 80 % target.
   n_episodes: 100
   seed: 0
-  image_size: 64
+  image_size: 128          # = the tiny VLM's input size
+  workers: 2               # expert processes

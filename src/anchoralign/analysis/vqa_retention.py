@@ -55,12 +55,13 @@ def _resolve(obj: Any, dotted: str) -> Any:
 
 
 def default_scorer(corpus: Any = "data/vqa", split: str = "heldout", generate_scenes: int = 0,
-                   **kwargs) -> Callable[[Any], Any]:
+                   generate_image_size: int = 128, generate_seed: int = 1, **kwargs) -> Callable[[Any], Any]:
     """`score_vqa` on one split; the corpus is opened once, before the first training step.
 
     A missing corpus folder fails with the command that builds it, unless `generate_scenes` > 0:
-    then a corpus of that many scenes is rendered into it first (the default run does this, so
-    that `make train` on a fresh machine needs no separate VQA collection)."""
+    then a corpus of that many scenes is rendered into it first, at `generate_image_size`, from
+    `generate_seed` (not pretraining's corpus seed 0, whose scenes the shipped VLM trained on) (the default
+    run does this, so that `make train` on a fresh machine needs no separate VQA collection)."""
     from pathlib import Path
 
     mod = importlib.import_module("anchoralign.evaluation.vqa")
@@ -68,7 +69,8 @@ def default_scorer(corpus: Any = "data/vqa", split: str = "heldout", generate_sc
         from anchoralign.data.vqa import collect_vqa
 
         log.info("VQA corpus %s is missing: rendering %d scenes for the retention curve", corpus, int(generate_scenes))
-        collect_vqa(n_scenes=int(generate_scenes), out=corpus, progress=False)
+        collect_vqa(n_scenes=int(generate_scenes), out=corpus, image_size=int(generate_image_size),
+                    seed=int(generate_seed), progress=False)
     data = mod.open_corpus(corpus, split)
     kwargs.setdefault("progress", False)
     return lambda backbone: mod.score_vqa(backbone, data, split=split, **kwargs)

@@ -26,7 +26,7 @@ SUMMARY_FILE = "collect_summary.json"
 KINDS = ("demos", "vqa")
 # Keys `conf/collect.yaml` defines; anything else (e.g. added with `+key=`) is a typo.
 CONFIG_KEYS = {"kind", "benchmark", "n_episodes", "n_scenes", "out", "seed", "image_size", "overwrite", "max_steps",
-               "max_tries", "heldout_fraction", "codec", "crf", "progress"}
+               "max_tries", "heldout_fraction", "codec", "crf", "progress", "workers"}
 EPISODE_SEED_STRIDE = 1_000_003
 
 
@@ -123,11 +123,60 @@ def _positive_int(name: str, v: Any) -> int:
     return int(v)
 
 
+_WORKER_ENV = None  # one env per collection worker process (spawned; MuJoCo contexts do not fork)
+
+
+def _worker_init(image_size: int, max_steps: int) -> None:
+    global _WORKER_ENV
+    import torch
+
+    torch.set_num_threads(1)
+    from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
+
+    _WORKER_ENV = TabletopEnv(TabletopConfig(image_size=image_size, max_steps=max_steps, split="train"))
+
+
+def _worker_episode(ep_seed: int) -> tuple[ExpertEpisode, str]:
+    ep = run_expert_episode(_WORKER_ENV, ep_seed)
+    return ep, _WORKER_ENV.instruction
+
+
+def _episodes_in_order(env, seeds, workers: int, image_size: int, max_steps: int):
+    """(seed, episode, instruction) for `seeds` in order: here, or from `workers` processes that run
+    ahead (each episode depends on its seed only, so the dataset is the same whatever `workers` is)."""
+    if workers <= 1:
+        for sd in seeds:
+            ep = run_expert_episode(env, sd)
+            yield sd, ep, env.instruction
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                             initargs=(image_size, max_steps)) as pool:
+        pending: list = []
+        it = iter(seeds)
+        for sd in it:  # keep 2 episodes per worker in flight, consume in seed order
+            pending.append((sd, pool.submit(_worker_episode, sd)))
+            if len(pending) < 2 * workers:
+                continue
+            sd0, fut = pending.pop(0)
+            ep, instruction = fut.result()
+            yield sd0, ep, instruction
+        for sd0, fut in pending:
+            ep, instruction = fut.result()
+            yield sd0, ep, instruction
+
+
 def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
                   overwrite: bool = False, max_steps: int = 150, max_tries: int | None = None,
-                  codec: str = "av1", crf: int = 20, progress: bool = True) -> CollectSummary:
-    """Run the scripted expert and write its successful episodes as a LeRobot v3.0 dataset."""
+                  codec: str = "av1", crf: int = 20, progress: bool = True, workers: int = 1) -> CollectSummary:
+    """Run the scripted expert and write its successful episodes as a LeRobot v3.0 dataset.
+
+    `workers` > 1 runs the expert in that many processes (the parent encodes and writes); the kept
+    episodes are the first `n_episodes` successes in seed order either way."""
     n_episodes = _positive_int("n_episodes", n_episodes)
+    workers = _positive_int("workers", workers)
     image_size = _positive_int("image_size", image_size)
     max_steps = _positive_int("max_steps", max_steps)
     max_tries = _positive_int("max_tries", max_tries) if max_tries is not None else 2 * n_episodes + 10
@@ -150,24 +199,26 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
     tried = kept = steps = frames = 0
     sim_time = 0.0
     kept_seeds: list[int] = []
+    seeds = (seed * EPISODE_SEED_STRIDE + k for k in range(max_tries))
     try:
         with LeRobotWriter(path, cams, fps=env.cfg.control_freq, codec=codec, crf=crf, overwrite=overwrite) as w, \
                 tqdm(total=n_episodes, desc="collect demos", unit="ep", disable=not progress) as bar:
-            while kept < n_episodes and tried < max_tries:
-                ep_seed = seed * EPISODE_SEED_STRIDE + tried
+            t0 = time.perf_counter()
+            for ep_seed, ep, instruction in _episodes_in_order(env, seeds, workers, image_size, max_steps):
                 tried += 1
-                t0 = time.perf_counter()
-                ep = run_expert_episode(env, ep_seed)
                 steps += len(ep.actions)
                 sim_time += time.perf_counter() - t0
                 if ep.success:
-                    w.add_episode(env.instruction, ep.states, ep.actions,
+                    w.add_episode(instruction, ep.states, ep.actions,
                                   {IMAGE_PREFIX + c: v for c, v in ep.images.items()})
                     kept += 1
                     frames += len(ep.actions)
                     kept_seeds.append(ep_seed)
                     bar.update(1)
                 bar.set_postfix(tried=tried, success=f"{kept / tried:.0%}")
+                if kept == n_episodes:
+                    break
+                t0 = time.perf_counter()
             if kept == 0:
                 raise RuntimeError(f"the expert failed all {tried} episodes; nothing written to {path}")
             if kept < n_episodes:
@@ -239,7 +290,7 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
                           image_size=cfg.get("image_size", 64), overwrite=bool(cfg.get("overwrite", False)),
                           max_steps=cfg.get("max_steps", 150), max_tries=cfg.get("max_tries"),
                           codec=cfg.get("codec", "av1"), crf=cfg.get("crf", 20),
-                          progress=bool(cfg.get("progress", True)))
+                          progress=bool(cfg.get("progress", True)), workers=cfg.get("workers", 1))
         print(s.table())
         return s
     if kind == "vqa":

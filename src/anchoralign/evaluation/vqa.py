@@ -275,6 +275,13 @@ def run_vqa_benchmark(cfg) -> dict:
 
     bench = cfg.benchmark
     corpus = resolve_path(bench.corpus_dir)
+    if not corpus.exists() and int(bench.get("generate_scenes") or 0) > 0:
+        # a fresh clone: render an evaluation corpus from a seed pretraining does not use (its corpus_seed is 0)
+        from anchoralign.data.vqa import collect_vqa
+
+        print(f"[vqa] {corpus} is missing: rendering {bench.generate_scenes} scenes (seed {bench.generate_seed}) into it")
+        collect_vqa(n_scenes=int(bench.generate_scenes), out=corpus, seed=int(bench.generate_seed),
+                    image_size=int(bench.generate_image_size), heldout_fraction=0.5)
     from omegaconf import OmegaConf
 
     ckpt = None if (OmegaConf.is_config(cfg) and OmegaConf.is_missing(cfg, "ckpt")) else cfg.get("ckpt")
