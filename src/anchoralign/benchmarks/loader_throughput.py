@@ -46,7 +46,7 @@ def _measure(root: Path, workers: int, augment: bool, batches: int, batch_size: 
 def main(argv: list[str] | None = None) -> None:
     args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv))
     torch.set_num_threads(1)
-    from anchoralign.data.datamodule import default_data_dir
+    from anchoralign.paths import default_data_dir
 
     batches = int(args.get("batches", 60))
     bs = int(args.get("batch_size", 32))

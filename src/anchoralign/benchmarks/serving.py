@@ -36,7 +36,9 @@ def default_export(out: Path) -> Path:
     from anchoralign.models.policy import build_policy
     from anchoralign.training.export import export_policy
 
-    conf = Path(__file__).resolve().parents[3] / "conf"
+    from anchoralign.paths import conf_dir
+
+    conf = conf_dir()
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(config_name="train")
     nodes = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("backbone", "action_head", "policy")}

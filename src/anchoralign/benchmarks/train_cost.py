@@ -58,10 +58,12 @@ from typing import Any
 
 import torch
 
+from anchoralign.paths import conf_dir
+
 ARMS = ("bc", "anchor_only", "align_only", "full", "cotrain", "cotrain_ki")
 EXPERIMENTS = {"bc": "bc_baseline", "anchor_only": "anchor_only", "align_only": "align_only", "full": "anchor_align",
                "cotrain": "cotrain", "cotrain_ki": "cotrain_ki"}
-CONF_DIR = Path(__file__).resolve().parents[3] / "conf"
+CONF_DIR = conf_dir()
 INSTRUCTION = "put the red mug on the green plate"
 PAPER_RATIO = 1.28
 PAPER_RATIO_KI = 1.95  # Co-training + KI: 2.50 vs 1.28 s/it ("+95%", appendix table "Training cost")

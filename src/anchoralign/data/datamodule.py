@@ -33,14 +33,9 @@ from anchoralign.data.episodes import EpisodeSource
 from anchoralign.data.normalize import NormStats
 from anchoralign.data.schema import Batch, Sample, collate
 from anchoralign.data.transforms import ImageAugment
+from anchoralign.paths import default_data_dir  # noqa: F401 - also the name data/collect.py imports from here
 
 log = logging.getLogger(__name__)
-
-
-def default_data_dir() -> Path:
-    """`<checkout>/data` (git-ignored) for an editable install, else `./data`."""
-    repo = Path(__file__).resolve().parents[3]
-    return repo / "data" if (repo / "pyproject.toml").is_file() else Path.cwd() / "data"
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:

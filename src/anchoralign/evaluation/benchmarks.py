@@ -15,7 +15,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-CONF_BENCHMARK_DIR = Path(__file__).resolve().parents[3] / "conf" / "benchmark"
+from anchoralign.paths import conf_dir
+
+CONF_BENCHMARK_DIR = conf_dir() / "benchmark"
 
 
 class BenchmarkError(ValueError):

@@ -30,7 +30,9 @@ def _loader_row(builder_dir: Path, n_batches: int) -> tuple[str, float, str]:
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.load(Path(__file__).resolve().parents[4] / "conf" / "data" / "rlds_libero.yaml")
+    from anchoralign.paths import conf_dir
+
+    cfg = OmegaConf.load(conf_dir() / "data" / "rlds_libero.yaml")
     cfg.root = str(builder_dir)
     dm = instantiate(cfg)
     dm.setup("fit")

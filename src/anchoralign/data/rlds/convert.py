@@ -4,7 +4,7 @@
         out=/data/lerobot/libero_spatial image_size=128
 
 The output is in the project conventions (gripper 1 = closed, state 8, cameras front/wrist, keys of
-DESIGN.md §4), so ``data=lerobot data.root=OUT`` trains on it with the default key map. Frames are kept
+docs/design.md §4), so ``data=lerobot data.root=OUT`` trains on it with the default key map. Frames are kept
 as stored, i.e. for LIBERO still rotated 180° relative to the simulator (evaluation rotates sim frames).
 """
 
@@ -22,8 +22,9 @@ from tqdm.auto import tqdm
 from anchoralign.data.lerobot import layout as L
 from anchoralign.data.lerobot.writer import LeRobotWriter
 from anchoralign.data.rlds.reader import RLDSEpisodeSource
+from anchoralign.paths import conf_dir
 
-_CONF_DIR = Path(__file__).resolve().parents[4] / "conf"
+_CONF_DIR = conf_dir()
 
 
 @dataclass

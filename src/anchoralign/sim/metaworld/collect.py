@@ -28,7 +28,7 @@ def collect_metaworld_demos(n_episodes: int = 50, out: str | Path | None = None,
     if not tasks:
         raise ValueError("collect_metaworld_demos needs at least one task")
     if out in (None, ""):
-        from anchoralign.data.datamodule import default_data_dir
+        from anchoralign.paths import default_data_dir
 
         out = default_data_dir() / "metaworld"
     path = check_output_dir(out, overwrite)
