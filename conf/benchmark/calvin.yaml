@@ -1,4 +1,4 @@
-# CALVIN ABC->D (benchmarks.md §4): 1000 chains of 5 subtasks, 360 steps each, SR@1..5 and
+# CALVIN ABC->D (docs/design.md §7.4): 1000 chains of 5 subtasks, 360 steps each, SR@1..5 and
 # average length (summary.chains). Needs the calvin packages and the task_ABC_D dataset.
 name: calvin
 description: CALVIN long-horizon chains on env D

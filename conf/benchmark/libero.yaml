@@ -1,4 +1,4 @@
-# LIBERO (benchmarks.md §1): 50 fixed init states per task, 10 settle steps, suite horizons
+# LIBERO (docs/design.md §7.1): 50 fixed init states per task, 10 settle steps, suite horizons
 # 220/280/300/520, 256² renders rotated 180°, env.seed(7). Needs the libero package and assets.
 name: libero
 description: LIBERO suites, the OpenVLA/openpi evaluation loop

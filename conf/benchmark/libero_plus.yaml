@@ -1,4 +1,4 @@
-# LIBERO-Plus (benchmarks.md §3): variants tagged by category and difficulty in
+# LIBERO-Plus (docs/design.md §7.3): variants tagged by category and difficulty in
 # task_classification.json, 1 episode per variant from initial_states[0]; Total = pooled success.
 # episodes_per_cell caps the variants run per cell (the full set is 10,030 variants).
 name: libero_plus

@@ -1,4 +1,4 @@
-# LIBERO-PRO (benchmarks.md §2): each axis is a regenerated suite <suite>_<suffix>; Total = mean of
+# LIBERO-PRO (docs/design.md §7.2): each axis is a regenerated suite <suite>_<suffix>; Total = mean of
 # the 20 suite x axis cells (summary.mean_over_cells).
 name: libero_pro
 description: LIBERO-PRO object / swap / language / task / environment suites

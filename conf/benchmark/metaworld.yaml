@@ -1,4 +1,4 @@
-# Meta-World v3 MT tasks (benchmarks.md §5): one episode per training goal k (k < 50), success if
+# Meta-World v3 MT tasks (docs/design.md §7.5): one episode per training goal k (k < 50), success if
 # info["success"] is 1 at any step; the corner cameras are rotated 180°. Perturbations: the generic
 # camera/lighting/background/noise wrappers, and rand_vec/hand_init_pos versions of the scene axes.
 name: metaworld

@@ -1,4 +1,4 @@
-# LIBERO-Plus's seven axes at levels 1-5 (benchmarks.md §3, §6); per-axis and pooled success.
+# LIBERO-Plus's seven axes at levels 1-5 (docs/design.md §7.3, §7.6); per-axis and pooled success.
 defaults:
   - tabletop
   - _self_

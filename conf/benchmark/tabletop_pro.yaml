@@ -1,4 +1,4 @@
-# LIBERO-PRO's axes on the embedded world (benchmarks.md §2.2): paraphrased instructions,
+# LIBERO-PRO's axes on the embedded world (docs/design.md §7.2): paraphrased instructions,
 # a recoloured/resized target still named as the original, the target swapped with another object.
 defaults:
   - tabletop

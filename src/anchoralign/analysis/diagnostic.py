@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 
 from anchoralign.analysis.diagnostic_labels import (
     AXES, CLASSES, NO_LABEL, LabelRules, action_head_labels, chunk_direction, episode_labels, parse_answer, question)
-from anchoralign.objectives.labels import DIRECTION_WORDS
+from anchoralign.sim.tabletop.vocabulary import DIRECTION_WORDS
 
 LANGUAGE_PROBES = ("generate", "align_head", "none")
 

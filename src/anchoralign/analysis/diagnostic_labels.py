@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from anchoralign.objectives.labels import DIRECTION_WORDS
+from anchoralign.sim.tabletop.vocabulary import DIRECTION_WORDS
 from anchoralign.sim.tabletop.vqa import T_TASK_DIRECTION, T_TASK_DONE
 
 AXES: tuple[str, ...] = ("direction", "task_completion", "grasp", "orientation")

@@ -16,18 +16,10 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from anchoralign import paths
 from anchoralign.analysis.report import AnalysisResult, write_result
 
 log = logging.getLogger(__name__)
-
-
-def _run_dir(cfg: DictConfig) -> Path:
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        return Path(HydraConfig.get().runtime.output_dir)
-    except Exception:  # called outside @hydra.main (tests, notebooks)
-        return Path(cfg.get("out_dir") or "outputs/analyze")
 
 
 def main(cfg: DictConfig) -> Any:
@@ -37,7 +29,7 @@ def main(cfg: DictConfig) -> Any:
     if node is None or "_target_" not in node:
         raise ValueError("analyze.py needs analysis=NAME, one of the files in conf/analysis/ "
                          "(each names its function with _target_)")
-    out_dir = _run_dir(cfg)
+    out_dir = paths.run_dir(cfg, "outputs/analyze", prefer_hydra=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.get("torch_threads"):
         import torch

@@ -2,7 +2,7 @@
 
 `qwen25_0_5b_shape`: VLA-Adapter's Prismatic composite with the real Qwen2.5-0.5B decoder
 (hidden 896, 24 layers, 14 heads, 2 KV heads, intermediate 4864, vocab 151936, tied
-embeddings; vla_adapter_starvla.md §1.1) and the real patch grid (patch 14, 4 DINOv2
+embeddings; docs/design.md §6.1) and the real patch grid (patch 14, 4 DINOv2
 registers, second-to-last block), but small vision towers so that a training step fits a CPU.
 `num_layers` (default 24) may cut the decoder depth for a CPU run: every per-layer proportion
 (widths, heads, LoRA rank, one head block per layer) stays, and the anchor's floor moves by
@@ -24,7 +24,7 @@ QWEN25_0_5B = dict(
     num_key_value_heads=2, max_position_embeddings=32768, rms_norm_eps=1e-6, tie_word_embeddings=True,
     rope_parameters={"rope_theta": 1000000.0, "rope_type": "default"},
 )
-# VLA-Adapter's towers (vla_adapter_starvla.md §1.1 item 5): for the analytic count only.
+# VLA-Adapter's towers (docs/design.md §6.1): for the analytic count only.
 DINOV2_L_REG4 = dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, mlp_ratio=4, patch_size=14,
                      num_register_tokens=4)
 SIGLIP_SO400M = dict(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16,

@@ -1,7 +1,7 @@
 """The episode-level protocol every dataset reader implements (LeRobot, RLDS, ...).
 
 A reader exposes a dataset as episodes of time steps, already in the project
-conventions (DESIGN.md §4), so that everything downstream (chunking, normalisation,
+conventions (docs/design.md §4), so that everything downstream (chunking, normalisation,
 augmentation, the DataModule) is source-agnostic:
 
 - ``actions(ep)`` is ``float32 [T, 7]``: ``[dx, dy, dz, droll, dpitch, dyaw, gripper]``
@@ -106,7 +106,7 @@ def validate_episode_arrays(source: EpisodeSource, ep: int, actions: np.ndarray,
 
 
 # Gripper conventions seen in the wild, named "<value when closed>_<value when open>".
-# Ours is "1_0" (DESIGN.md §4). LIBERO's raw actions, as stored in OpenVLA's RLDS LIBERO
+# Ours is "1_0" (docs/design.md §4). LIBERO's raw actions, as stored in OpenVLA's RLDS LIBERO
 # set too, are "1_-1" (+1 closes); OpenVLA's `1 - clip(a, 0, 1)` happens only when loading.
 # "0_1" (0 = closed, 1 = open) is what OpenVLA's loader hands its model.
 GRIPPER_CONVENTIONS = ("1_0", "1_-1", "-1_1", "0_1")

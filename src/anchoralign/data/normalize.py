@@ -1,4 +1,4 @@
-"""q01/q99 normalisation of actions and proprio (DESIGN.md §4), stored with every checkpoint.
+"""q01/q99 normalisation of actions and proprio (docs/design.md §4), stored with every checkpoint.
 
     x_hat = clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)
 

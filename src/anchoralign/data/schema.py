@@ -1,4 +1,4 @@
-"""The batch schema every data source produces and every model consumes (DESIGN.md §3).
+"""The batch schema every data source produces and every model consumes (docs/design.md §3).
 
 A reader yields `Sample`s (one time step with its action chunk, already normalised);
 `collate` stacks them into a `Batch`. Cameras are ordered third-person first, then wrist.

@@ -1,6 +1,6 @@
 """VLA-Adapter's (OpenVLA's) training image augmentation in pure torch.
 
-Order and ranges as VLA-Adapter's RLDS pipeline (vla_adapter_starvla.md §38): a random
+Order and ranges as VLA-Adapter's RLDS pipeline (docs/design.md §6.7): a random
 crop of 90% of the area at aspect 1 resized back, brightness +-0.2 (additive, as
 `tf.image.random_brightness`), contrast x[0.8, 1.2] about each channel's mean,
 saturation x[0.8, 1.2] and hue +-0.05 of a turn (in HSV), clipping to [0, 1] after each

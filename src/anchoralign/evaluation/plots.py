@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from .results import CLEAN_AXIS, Results
+from .writer import summary_writer
 
 
 def radar_plot(res: Results, path: str | Path | None = None, logger: Any = None, tag: str = "eval/radar",
@@ -59,9 +60,7 @@ def _finish(fig, path, logger, tag, step):
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=100)
-    from .runner import _writer
-
-    w = _writer(logger)
+    w = summary_writer(logger)
     if w is not None:
         w.add_figure(tag, fig, step)
     plt.close(fig)

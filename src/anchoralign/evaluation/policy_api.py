@@ -9,7 +9,7 @@ import numpy as np
 
 @runtime_checkable
 class RolloutPolicy(Protocol):
-    """A policy acting in an env. Actions are in the project convention (DESIGN.md §4),
+    """A policy acting in an env. Actions are in the project convention (docs/design.md §4),
     de-normalised: 7-D [dx, dy, dz, droll, dpitch, dyaw, gripper], gripper in [0, 1], 1 = closed.
     """
 

@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from anchoralign.data.schema import ACTION_DIM
+
 from .policy_api import RolloutPolicy
 
-ACTION_DIM = 7
 BUILTIN = ("expert", "random")
 
 

@@ -1,7 +1,7 @@
 """Typed evaluation results: per-episode records, cells, summary, and their files.
 
-`results.json` follows DESIGN.md §4: one cell per suite × axis × level. The summary carries
-the aggregates each benchmark reports (benchmarks.md §6 "Scoring"):
+`results.json` follows docs/design.md §4: one cell per suite × axis × level. The summary carries
+the aggregates each benchmark reports (docs/design.md §7.6):
 - `mean_over_cells`: unweighted mean of the cells (LIBERO-PRO "Total"),
 - `pooled`: successes / episodes over every perturbed episode (LIBERO-Plus "Total"),
 - `per_axis`: pooled success per axis (LIBERO-Plus columns) and `axis_mean` (their unweighted mean),

@@ -6,18 +6,11 @@ import logging
 from pathlib import Path
 from typing import Any
 
+from anchoralign import paths
+
 from .results import Results
 
 log = logging.getLogger(__name__)
-
-
-def _run_dir(cfg: Any) -> Path:
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        return Path(HydraConfig.get().runtime.output_dir)
-    except Exception:  # called outside a Hydra app (tests, notebooks)
-        return Path(cfg.get("out_dir") or "outputs/eval/manual")
 
 
 def _custom_runner(bench: Any):
@@ -62,7 +55,7 @@ def main(cfg: Any) -> Results | Any:
         policy(None).close()  # reach the server (and pass its key check) before anything is built
     else:
         make_factory(target)
-    run_dir = _run_dir(cfg)
+    run_dir = paths.run_dir(cfg, "outputs/eval/manual", prefer_hydra=True)
     out_dir = run_dir / "eval" / bench.name
     writer = None
     if cfg.get("tensorboard", True):

@@ -28,6 +28,7 @@ from anchoralign.sim.perturbations import EpisodeSpec
 from .benchmarks import BenchmarkSpec, load_benchmark
 from .reference_policies import CheckpointError, make_factory, validate_policy
 from .results import EpisodeRecord, Results, make_results
+from .writer import summary_writer
 
 log = logging.getLogger(__name__)
 
@@ -337,16 +338,8 @@ def _chain_summary(records: Sequence[EpisodeRecord]) -> dict[str, Any]:
     return {k: chain_metrics(v) for k, v in by_cell.items()}
 
 
-def _writer(logger: Any):
-    """A SummaryWriter from a Lightning logger or a writer itself."""
-    if logger is None:
-        return None
-    exp = getattr(logger, "experiment", None)
-    return exp if exp is not None and hasattr(exp, "add_scalar") else (logger if hasattr(logger, "add_scalar") else None)
-
-
 def log_scalars(res: Results, logger: Any, step: int = 0) -> None:
-    w = _writer(logger)
+    w = summary_writer(logger)
     if w is None:
         return
     b = res.benchmark

@@ -13,6 +13,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .writer import summary_writer
+
 log = logging.getLogger(__name__)
 
 
@@ -63,9 +65,7 @@ def add_video(writer: Any, tag: str, frames: np.ndarray, step: int = 0, fps: int
 def write_videos(outputs: Sequence[Any], out_dir: str | Path, logger: Any = None, tag: str = "eval",
                  step: int = 0, fps: int = 20) -> list[Path]:
     """One mp4 per recorded episode: <suite>_<axis>_L<level>_ep<k>_<success|fail>.mp4."""
-    from .runner import _writer
-
-    w = _writer(logger)
+    w = summary_writer(logger)
     paths = []
     for o in outputs:
         if o.frames is None:

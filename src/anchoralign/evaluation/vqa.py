@@ -271,7 +271,7 @@ def evaluate_backbone(backbone, corpus: Any, out_dir: str | Path, split: str = "
 
 def run_vqa_benchmark(cfg) -> dict:
     """`python eval.py benchmark=vqa [ckpt=PATH]`: returns {"accuracy", "per_type", "out_dir"}."""
-    from anchoralign.training.pretrain_vlm import resolve_path, run_dir_from_cfg
+    from anchoralign.paths import resolve_path, run_dir
 
     bench = cfg.benchmark
     corpus = resolve_path(bench.corpus_dir)
@@ -287,7 +287,7 @@ def run_vqa_benchmark(cfg) -> dict:
     ckpt = None if (OmegaConf.is_config(cfg) and OmegaConf.is_missing(cfg, "ckpt")) else cfg.get("ckpt")
     backbone, name = load_backbone_for_vqa(ckpt)
     torch.manual_seed(int(cfg.get("seed") or 0))
-    out_dir = run_dir_from_cfg(cfg) / "eval" / "vqa"
+    out_dir = run_dir(cfg, "outputs/eval/manual", prefer_hydra=True) / "eval" / "vqa"
     res = evaluate_backbone(backbone, corpus, out_dir, split=bench.split, checkpoint=name,
                             batch_size=int(bench.batch_size), max_items=bench.get("max_items"))
     print(res.to_markdown())

@@ -17,7 +17,7 @@ import torch
 from anchoralign.data.normalize import NormStats
 from anchoralign.data.schema import ACTION_DIM, CAMERAS
 from anchoralign.models.artefact import EXPORT_FILES, PolicyLoadError  # noqa: F401  (re-exported: callers catch it here)
-from anchoralign.objectives.labels import DIRECTION_WORDS
+from anchoralign.sim.tabletop.vocabulary import DIRECTION_WORDS
 
 
 class VLARolloutPolicy:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Mapping
 
-from anchoralign.objectives.labels import DIRECTION_WORDS
+from anchoralign.sim.tabletop.vocabulary import DIRECTION_WORDS, SCATTER_WORDS
 
 SHUFFLE_MAP: Mapping[str, str] = {
     "forward": "right",
@@ -21,14 +21,8 @@ SHUFFLE_MAP: Mapping[str, str] = {
     "up": "left",
     "down": "backward",
 }
-SCATTER_MAP: Mapping[str, str] = {
-    "forward": "purple",
-    "backward": "seven",
-    "left": "today",
-    "right": "music",
-    "up": "tree",
-    "down": "math",
-}
+# forward -> purple, backward -> seven, left -> today, right -> music, up -> tree, down -> math
+SCATTER_MAP: Mapping[str, str] = dict(zip(DIRECTION_WORDS, SCATTER_WORDS, strict=True))
 ABLATIONS: dict[str, Mapping[str, str]] = {
     "none": {w: w for w in DIRECTION_WORDS},
     "shuffle": SHUFFLE_MAP,

@@ -3,15 +3,15 @@
 Three steps, no human annotation: average the chunk's translation over its (non-pad)
 steps, drop near-stationary samples (``||v̄||_2 < τ``), then take the dominant axis
 (ties broken x > y > z) and let its sign pick the word. Labels are built from the
-normalised action targets the model trains on (DESIGN.md §4).
+normalised action targets the model trains on (docs/design.md §4).
 """
 
 from __future__ import annotations
 
 import torch
 
-# Class order is a project convention (DESIGN.md §4); ablation maps index into it.
-DIRECTION_WORDS: tuple[str, ...] = ("forward", "backward", "left", "right", "up", "down")
+# Class order is a project convention (docs/design.md, "The method"); ablation maps index into it.
+from anchoralign.sim.tabletop.vocabulary import DIRECTION_WORDS  # noqa: F401 - re-exported: objectives.DIRECTION_WORDS
 IGNORE_INDEX = -100
 DEFAULT_TAU = 0.15
 

@@ -31,20 +31,20 @@ from anchoralign.data.fast_tokenizer import FastTokenizer
 from anchoralign.data.normalize import NormStats
 from anchoralign.data.schema import Batch
 from anchoralign.data.vqa_cotrain import CotrainVQASource
+from anchoralign.models.artefact import CKPT_KEY
 from anchoralign.models.policy import VLAPolicy
 from anchoralign.objectives.action_tokens import action_token_loss, token_targets
 from anchoralign.objectives.align import AlignObjective
 from anchoralign.objectives.anchor import ANCHOR_INPUTS, REDUCTIONS, AnchorTeacher, anchor_loss, resolve_layers
 from anchoralign.objectives.labels import check_tau
 
-CKPT_KEY = "anchoralign"
 # Direction labels are computed on the chunk's translation in `label_space`:
 # - raw: the dataset's own action units (OSC deltas in [-1, 1], as LIBERO's), recovered from the
 #   normalised targets with the run's NormStats. Zero motion stays zero, so tau=0.15 filters
 #   stationary chunks. The default: q01/q99 bounds are asymmetric on the embedded data (dx in
 #   [-0.7, 1.0]), where a standing arm normalises to dx = -0.18 and would be labelled "backward"
 #   (measured: 17% of chunks "backward" vs 2% in raw units, ignored share 2% vs 10%).
-# - normalized: the [-1, 1] targets the head regresses (DESIGN.md §4's wording; equal to raw up to
+# - normalized: the [-1, 1] targets the head regresses (docs/design.md §4's wording; equal to raw up to
 #   a scale when the bounds are symmetric, as on LIBERO).
 LABEL_SPACES = ("raw", "normalized")
 

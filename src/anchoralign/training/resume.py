@@ -2,7 +2,7 @@
 
 Why this exists: on SLURM, hydra-submitit-launcher requeues a preempted or timed-out job by running
 the *same Hydra job again* in the *same output directory*, and submitit's USR1 handler pre-empts
-Lightning's own HPC checkpoint (``framework_anchors.md`` §4). Nothing is lost only if the train task
+Lightning's own HPC checkpoint (``docs/design.md`` §9). Nothing is lost only if the train task
 finds ``<output_dir>/checkpoints/last.ckpt`` by itself. A run killed by hand (SIGKILL) and started
 again with the same ``hydra.run.dir`` resumes the same way.
 
@@ -53,6 +53,8 @@ import torch
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch.utils.data import DataLoader, RandomSampler, SequentialSampler
 
+from anchoralign.paths import run_dir
+
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last.ckpt"
 
@@ -93,14 +95,10 @@ def _get(cfg: Any, dotted: str, default: Any = None) -> Any:
 
 
 def _output_dir(cfg: Any) -> Path:
-    out = _get(cfg, "paths.output_dir")
-    if out is None:
-        from hydra.core.hydra_config import HydraConfig
-
-        if not HydraConfig.initialized():
-            raise ValueError("resolve_ckpt_path needs cfg.paths.output_dir (or a running Hydra job) to find checkpoints")
-        out = HydraConfig.get().runtime.output_dir
-    return Path(str(out))
+    try:
+        return run_dir(cfg)
+    except ValueError:
+        raise ValueError("resolve_ckpt_path needs cfg.paths.output_dir (or a running Hydra job) to find checkpoints") from None
 
 
 def _is_multirun() -> bool:

@@ -19,22 +19,11 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from anchoralign.models.policy import build_policy
+from anchoralign.paths import run_dir
 from anchoralign.training.export import export_policy
 from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
 
 log = logging.getLogger(__name__)
-
-
-def output_dir(cfg: DictConfig) -> Path:
-    d = OmegaConf.select(cfg, "paths.output_dir", default=None)
-    if d is None:
-        try:
-            from hydra.core.hydra_config import HydraConfig
-
-            d = HydraConfig.get().runtime.output_dir
-        except Exception:
-            d = "."
-    return Path(str(d)).resolve()
 
 
 def instantiate_named(node: DictConfig | None) -> list:
@@ -72,7 +61,7 @@ def _final_scalars(trainer: pl.Trainer) -> dict[str, float]:
 
 def run_policy(cfg: DictConfig) -> dict[str, Any]:
     t_start = time.perf_counter()
-    out_dir = output_dir(cfg)
+    out_dir = run_dir(cfg, ".").resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     from anchoralign.training.completion import config_digests, finished_metrics
 

@@ -1,6 +1,6 @@
 """LeRobotDataset on-disk layout shared by the writer and the reader.
 
-Facts from LeRobot 0.6 (framework_anchors.md Part B §5): v3.0 concatenates many episodes
+Facts from LeRobot 0.6 (docs/design.md §11): v3.0 concatenates many episodes
 per parquet / mp4 file (`chunk-XXX/file-YYY`), v2.1 stores one parquet and one mp4 per
 episode with JSON-lines metadata. Only names and schema live here; no I/O policy.
 """
@@ -36,7 +36,7 @@ DEFAULT_CHUNKS_SIZE = 1000
 DEFAULT_DATA_FILES_SIZE_MB = 100
 DEFAULT_VIDEO_FILES_SIZE_MB = 200
 
-# Our dataset's feature keys (DESIGN.md §4).
+# Our dataset's feature keys (docs/design.md §4).
 IMAGE_PREFIX = "observation.images."
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"

@@ -72,7 +72,7 @@ def prismatic_qwen25(path: str, tokenizer_path: str | None = None, vision_parts:
                      lora: Mapping | None = None) -> VLMBackbone:
     from .prismatic_checkpoint import load_prismatic_checkpoint
 
-    from anchoralign.training.pretrain_vlm import resolve_path
+    from anchoralign.paths import resolve_path
 
     bb = load_prismatic_checkpoint(resolve_path(path), tokenizer_path=tokenizer_path,
                                    vision_parts=_plain(vision_parts), num_cameras=num_cameras, dtype=_dtype(dtype))

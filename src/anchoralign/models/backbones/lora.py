@@ -1,4 +1,4 @@
-"""LoRA on a backbone through peft, injected in place (vla_adapter_starvla.md §1.7 item 40).
+"""LoRA on a backbone through peft, injected in place (docs/design.md §6.6).
 
 Adapters go on every `nn.Linear` of the backbone (peft's "all-linear": vision towers, projector and
 LM) except the LM head, which stays frozen for alignment. They are injected into the backbone

@@ -1,6 +1,6 @@
 """Prismatic checkpoints (the `prism-qwen25-extra-dinosiglip-224px-0_5b` layout) <-> PrismaticBackbone.
 
-On-disk layout (vla_adapter_starvla.md §1.1):
+On-disk layout (docs/design.md §6.1):
     <run>/config.json                      Prismatic run config: {"model": {vision_backbone_id, llm_backbone_id,
                                            arch_specifier, image_resize_strategy, ...}} and/or the HF skeleton
                                            fields (text_config, timm_model_ids, image_sizes, ...)
@@ -32,7 +32,7 @@ from .prismatic import PrismaticBackbone, PrismaticConfig
 from .tokenizer import load_tokenizer
 from .weights import load_checked_state_dict
 
-# Presets for the ids of the released checkpoint (vla_adapter_starvla.md §1.1 items 2, 4, 5).
+# Presets for the ids of the released checkpoint (docs/design.md §6.1).
 VISION_PRESETS = {
     "dinosiglip-vit-so-224px": dict(
         dino=dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096,

@@ -1,4 +1,4 @@
-"""Prompt layouts of the backbones (vla_adapter_starvla.md §1.2).
+"""Prompt layouts of the backbones (docs/design.md §6.2).
 
 `qwen` is VLA-Adapter's Qwen chat layout with its system prompt, ending in
 "<|im_start|>assistant\\n" (the trimmed training prompt equals the eval prompt). `plain` is the

@@ -1,4 +1,4 @@
-"""The native HF VLM, StarVLA's backbone: Qwen2.5-VL (vla_adapter_starvla.md §2.2).
+"""The native HF VLM, StarVLA's backbone: Qwen2.5-VL (docs/design.md §6.4).
 
 One user message per sample: one image entry per camera (third-person first, then wrist), then the
 instruction text; the chat template adds the system prompt and the generation prompt. Each

@@ -15,6 +15,8 @@ from typing import Iterable
 from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers
 from transformers import PreTrainedTokenizerFast
 
+from anchoralign.sim.tabletop.vocabulary import DIRECTION_WORDS, SCATTER_WORDS
+
 PAD_TOKEN = "<|endoftext|>"  # pad = eos, as in Qwen2
 UNK_TOKEN = "<unk>"
 IM_START = "<|im_start|>"
@@ -26,8 +28,6 @@ SPECIAL_TOKENS: tuple[str, ...] = (PAD_TOKEN, UNK_TOKEN, IM_START, IM_END) + tup
     f"<|extra_{i}|>" for i in range(NUM_EXTRA_TOKENS)
 )
 
-DIRECTION_WORDS: tuple[str, ...] = ("forward", "backward", "left", "right", "up", "down")
-SCATTER_WORDS: tuple[str, ...] = ("purple", "seven", "today", "music", "tree", "math")
 # Words of the prompt templates (prompting.py) and of the diagnostic motion question.
 PROMPT_WORDS: tuple[str, ...] = tuple(
     "system user assistant you are a helpful what action should the robot take to ? . , "

@@ -1,4 +1,4 @@
-"""VLA-Adapter's Bridge Attention regression head, Pro form (vla_adapter_starvla.md §1.3-1.4).
+"""VLA-Adapter's Bridge Attention regression head, Pro form (docs/design.md §6.3).
 
 One policy block per decoder layer: block i conditions the K action latents on layer i's
 raw VLM states (vision positions) and action-query states, the query keys joined by the

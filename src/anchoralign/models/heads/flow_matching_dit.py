@@ -1,4 +1,4 @@
-"""GR00T-style flow-matching DiT action head, as StarVLA's QwenGR00T (vla_adapter_starvla.md §2.3, Part 3).
+"""GR00T-style flow-matching DiT action head, as StarVLA's QwenGR00T (docs/design.md §6.4).
 
 Tokens [state (1), future (F), action (K)] run through DiT blocks that alternate
 cross-attention to the VLM's final-norm tokens (even blocks, padding masked as StarVLA)

@@ -1,4 +1,4 @@
-"""OFT-style parallel decoding head, as StarVLA's QwenOFT (vla_adapter_starvla.md §2.4).
+"""OFT-style parallel decoding head, as StarVLA's QwenOFT (docs/design.md §6.5).
 
 The final-norm states (what the LM head reads) of the last K appended action queries are decoded in parallel, one
 action per token, by an MLP-ResNet: LN -> Linear -> ReLU -> n x [x + ReLU(Linear(LN(x)))]

@@ -1,4 +1,4 @@
-"""CALVIN's long-horizon protocol (benchmarks.md §4), independent of the `calvin` packages.
+"""CALVIN's long-horizon protocol (docs/design.md §7.4), independent of the `calvin` packages.
 
 1000 chains of 5 subtasks from `get_sequences`, 360 steps per subtask, the env is not reset between
 subtasks but the policy is, success of a subtask = the task oracle finds it between the state at the

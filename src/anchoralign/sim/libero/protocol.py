@@ -1,4 +1,4 @@
-"""The LIBERO evaluation protocol as data and small functions (benchmarks.md §1-3), kept free of the
+"""The LIBERO evaluation protocol as data and small functions (docs/design.md §7.1-7.3), kept free of the
 `libero` package so it is unit-tested here; `env.py` binds it to the real simulator.
 
 - 50 fixed init states per task, `env.reset(); obs = env.set_init_state(init_states[k])`;

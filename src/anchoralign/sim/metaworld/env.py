@@ -1,8 +1,8 @@
 """Meta-World v3 MT tasks in the project's conventions, with the perturbation hooks.
 
-Protocol (benchmarks.md §5.3): per task, episode k uses training goal k of 50 (k mod 50), horizon
+Protocol (docs/design.md §7.5): per task, episode k uses training goal k of 50 (k mod 50), horizon
 ≤ 500, success if `info["success"]` is 1 at any step. Frames of the `corner`/`corner2` cameras come out
-upside-down and are rotated 180° (`img[::-1, ::-1]`, §5.5).
+upside-down and are rotated 180° (`img[::-1, ::-1]`, §7.5).
 
 Conventions: the Sawyer faces +y, so the project's +x (forward) is Meta-World +y and +y (left) is
 Meta-World −x; z is up. Translation units: 1 = Meta-World's full action (1 cm of mocap motion per

@@ -1,4 +1,4 @@
-"""Meta-World versions of the scene axes (benchmarks.md §5.2, §6): through `rand_vec` (object and
+"""Meta-World versions of the scene axes (docs/design.md §7.5, §7.6): through `rand_vec` (object and
 goal placement) and `hand_init_pos` (Meta-World is mocap-driven, so robot_init moves the hand)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Meta-World has no native text (benchmarks.md §6): one instruction and three paraphrases per task."""
+"""Meta-World has no native text (docs/design.md §7.5): one instruction and three paraphrases per task."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Generic perturbation wrappers (benchmarks.md §6): `make_perturbation(axis, level, seed)`.
+"""Generic perturbation wrappers (docs/design.md §7.6): `make_perturbation(axis, level, seed)`.
 
 Axes: language_rephrase, object_swap, position_swap (LIBERO-PRO); camera, robot_init,
 language_rewrite, lighting, background, sensor_noise, layout (LIBERO-Plus); heldout_target and

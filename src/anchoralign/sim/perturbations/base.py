@@ -1,4 +1,4 @@
-"""The perturbation contract (benchmarks.md §6), shared by the tabletop and Meta-World adapters.
+"""The perturbation contract (docs/design.md §7.6), shared by the tabletop and Meta-World adapters.
 
 A `Perturbation(level, seed)` of one axis has up to five hooks, called by the env adapter in this
 order each episode:

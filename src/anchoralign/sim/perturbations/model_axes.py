@@ -1,6 +1,6 @@
 """Axes that edit the compiled MuJoCo model at reset: camera, lighting, background texture.
 
-Pitfalls handled (benchmarks.md §5.6): camera and light pose edits are stale until `mj_forward`
+Pitfalls handled (docs/design.md §7.7): camera and light pose edits are stale until `mj_forward`
 (the base class calls `ctx.run_forward()` after `_model`); texture pixel edits need
 `mjr_uploadTexture` on the live render context (`ctx.upload_texture`). Every array is saved on
 first touch and written back by `restore()`.

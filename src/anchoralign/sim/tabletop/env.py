@@ -1,4 +1,4 @@
-"""TabletopEnv: the embedded world in the project's conventions (DESIGN.md §4).
+"""TabletopEnv: the embedded world in the project's conventions (docs/design.md §4).
 
 Action (7): [dx, dy, dz, droll, dpitch, dyaw, gripper] in the robot base frame (= world axes here:
 the Panda base sits at x=-0.56 facing +x), translation/rotation in robosuite OSC_POSE normalised

@@ -40,7 +40,8 @@ PLATE_RGBA: dict[str, tuple[float, float, float, float]] = {
 }
 PLATE_COLOURS: tuple[str, ...] = tuple(PLATE_RGBA)
 
-# Direction words in the project's class order (DESIGN.md §4) and the Scatter control's words.
+# The one home of the direction words, in the project's class order (docs/design.md, "The method"), and of
+# the Scatter control's words: the objectives, the tokenizer and the diagnostics import them from here.
 DIRECTION_WORDS: tuple[str, ...] = ("forward", "backward", "left", "right", "up", "down")
 SCATTER_WORDS: tuple[str, ...] = ("purple", "seven", "today", "music", "tree", "math")
 
@@ -58,22 +59,3 @@ def instruction_for(colour: str, shape: str, plate_colour: str | None = None) ->
     """The instruction template; `plate_colour` is given only when the scene has several plates."""
     plate = f"the {plate_colour} plate" if plate_colour else "the plate"
     return f"pick up the {colour} {shape} and place it on {plate}"
-
-
-def world_words() -> list[str]:
-    """Every word of instructions, VQA questions, answers and captions, sorted and unique.
-
-    The tiny VLM's word-level tokenizer is built from this list, so any text the world emits must
-    tokenise (with `tokenize_words`) into these words; tests check that on a generated corpus.
-    """
-    from . import vqa  # local import: vqa builds on the scene module, which imports this one
-
-    words: set[str] = set()
-    for c in COLOURS + PLATE_COLOURS:
-        for s in SHAPES:
-            words.update(tokenize_words(instruction_for(c, s, c)))
-            words.update(tokenize_words(instruction_for(c, s)))
-    words.update(COLOURS, PLATE_COLOURS, SHAPES, DIRECTION_WORDS, SCATTER_WORDS, NUMBER_WORDS)
-    for text in vqa.template_texts():
-        words.update(tokenize_words(text))
-    return sorted(words)
