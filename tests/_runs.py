@@ -81,7 +81,7 @@ def metrics(run_dir: Path) -> dict:
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small synthetic LeRobot dataset (4 episodes, 64x64) that train.py reads with data.root=."""
-    from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+    from anchoralign.testing.lerobot import write_synthetic_dataset
 
     root = tmp_path_factory.mktemp("tiny_lerobot") / "ds"
     write_synthetic_dataset(root, n_episodes=4, image_size=64, lengths=(16, 20), seed=2)

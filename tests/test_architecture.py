@@ -1,8 +1,8 @@
 """The package's floors only point down, and no module reaches into another's private names.
 
 Floors, lowest first (docs/design.md, "Floors"): sim -> data -> models -> objectives -> training
--> serving -> evaluation -> analysis, then the leaves benchmarks and testing, which nothing in
-the package imports. A module may import its own floor and any floor below it; the top-level
+-> serving -> evaluation -> analysis, then the leaves benchmarks and testing, which no floor
+imports. A module may import its own floor and any floor below it; the top-level
 modules (`anchoralign/__init__.py`, `anchoralign/paths.py`) sit under every floor and import no
 floor at all. Serving sits under evaluation because `eval.py policy=ws://...` evaluates through
 its client. Imports inside functions count: a lazy import is still a dependency.
@@ -45,9 +45,6 @@ ALLOWED: dict[tuple[str, str], str] = {
     # The training entry point evaluates the finished policy in the same job (train.py's eval block).
     # Fix: the train-then-evaluate sequence to the entry point's floor (an `eval` group run after fit).
     ("anchoralign.training.train_policy", "anchoralign.evaluation.runner.evaluate"): "train.py evaluates at the end",
-    # Research probes that reach into private helpers; they leave the package for experiments/ (outside this walk).
-    ("anchoralign.benchmarks.oracle_vision_vqa", "anchoralign.training.pretrain_vlm._load_split"): "moves to experiments/",
-    ("anchoralign.benchmarks.visual_bc", "anchoralign.training.train_policy._meta"): "moves to experiments/",
 }
 
 
@@ -95,7 +92,7 @@ def offences() -> list[tuple[str, str, str]]:
             full = f"{target}.{name}" if name and name != "*" else target
             there = floor_of(full if target == "anchoralign" else target)
             where = f"{path.relative_to(PKG.parents[1])}:{line}"
-            if there > here or (here == len(FLOORS) and there == len(FLOORS) and full.split(".")[1] != mod.split(".")[1]):
+            if there > here:
                 found.append((where, mod, full))
             elif name and name.startswith("_") and not name.startswith("__") and target != mod:
                 found.append((where, mod, full))

@@ -137,7 +137,7 @@ def test_interrupted_collection_leaves_nothing_complete(tmp_path, monkeypatch):
 
 
 def test_stale_temp_dir_of_a_killed_writer_is_removed(tmp_path):
-    from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+    from anchoralign.testing.lerobot import write_synthetic_dataset
 
     stale = tmp_path / ".d.tmp-999999999-deadbeef"  # no such pid
     (stale / "meta").mkdir(parents=True)

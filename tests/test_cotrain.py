@@ -108,7 +108,7 @@ def test_fast_and_vqa_losses_reach_the_backbone_and_fast_inputs_do_not_leak_into
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+    from anchoralign.testing.lerobot import write_synthetic_dataset
 
     root = tmp_path_factory.mktemp("data") / "tiny"
     write_synthetic_dataset(root, n_episodes=3, image_size=64, lengths=(10, 14), codec="h264")
@@ -272,7 +272,7 @@ def test_cotrain_config_errors_come_before_any_data(overrides, match, tmp_path):
 def test_cli_train_py_cotrain_ki_3_steps(vqa_corpus, tmp_path):
     """The real entry point, as a user types it: python train.py +experiment=cotrain_ki trainer.max_steps=3."""
     from _runs import metrics, run, tiny_train_args
-    from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+    from anchoralign.testing.lerobot import write_synthetic_dataset
 
     data = tmp_path / "ds"
     write_synthetic_dataset(data, n_episodes=3, image_size=64, lengths=(10, 14), codec="h264")

@@ -16,7 +16,7 @@ from anchoralign.data.datamodule import AnchorAlignDataModule
 from anchoralign.data.episodes import DatasetFormatError
 from anchoralign.data.lerobot import layout as L
 from anchoralign.data.lerobot.reader import LeRobotSource
-from anchoralign.data.lerobot.synthetic import synthetic_frames, write_synthetic_dataset
+from anchoralign.testing.lerobot import synthetic_frames, write_synthetic_dataset
 
 DATA = "data/chunk-000/file-000.parquet"
 FRONT = "videos/observation.images.front/chunk-000/file-000.mp4"

@@ -11,7 +11,7 @@ from hydra.utils import instantiate
 from anchoralign.data.chunking import ChunkDataset
 from anchoralign.data.datamodule import AnchorAlignDataModule, split_episodes
 from anchoralign.data.lerobot.reader import LeRobotSource
-from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+from anchoralign.testing.lerobot import write_synthetic_dataset
 from anchoralign.data.normalize import NormStats
 from anchoralign.data.schema import Batch
 from anchoralign.data.transforms import ImageAugment
@@ -170,8 +170,8 @@ def test_prepare_data_collects_when_absent(tmp_path, monkeypatch):
 
 def test_every_format_gives_the_same_batch_schema(ds, tmp_path, conf_dir, monkeypatch):
     """LeRobot v3 (ours), LeRobot v2.1 and RLDS (LIBERO-like fixture) through the same configs."""
-    from anchoralign.data.lerobot.synthetic import write_synthetic_v21
-    from anchoralign.data.rlds.fixtures import write_libero_rlds
+    from anchoralign.testing.lerobot import write_synthetic_v21
+    from anchoralign.testing.rlds import write_libero_rlds
 
     monkeypatch.setenv("ANCHORALIGN_CACHE_DIR", str(tmp_path / "cache"))
     root, _ = ds

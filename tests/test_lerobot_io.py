@@ -11,7 +11,7 @@ from anchoralign.data.episodes import EpisodeSource
 from anchoralign.data.lerobot import layout as L
 from anchoralign.data.lerobot.check import check_dataset
 from anchoralign.data.lerobot.reader import LeRobotSource
-from anchoralign.data.lerobot.synthetic import write_synthetic_dataset, write_synthetic_v21
+from anchoralign.testing.lerobot import write_synthetic_dataset, write_synthetic_v21
 from anchoralign.data.lerobot.writer import LeRobotWriter
 
 # CRF 20 (our default) on 32x32 synthetic frames: mean abs error ~3/255, mostly yuv420p chroma

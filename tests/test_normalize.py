@@ -6,7 +6,7 @@ import torch
 
 from anchoralign.data.lerobot import layout as L
 from anchoralign.data.lerobot.reader import LeRobotSource
-from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+from anchoralign.testing.lerobot import write_synthetic_dataset
 from anchoralign.data.normalize import NormStats
 
 

@@ -3,9 +3,12 @@
 import pytest
 import torch
 
-from anchoralign.benchmarks.oracle_vision_vqa import ARMS, GRID, LabelVision, main, sincos_2d, to_label_images
+from experiments.oracle_vision_vqa import ARMS, GRID, LabelVision, main, sincos_2d, to_label_images
 from anchoralign.data.vqa import collect_vqa
 from anchoralign.training.pretrain_vlm import _load_split
+
+# A research probe (experiments/), not the product: its end-to-end runs are minutes on a CPU.
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

@@ -263,7 +263,7 @@ def test_finished_run_detection(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def grid_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """8 synthetic episodes: the probes split episodes three ways, so 4 are too few."""
-    from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+    from anchoralign.testing.lerobot import write_synthetic_dataset
 
     root = tmp_path_factory.mktemp("grid_lerobot") / "ds"
     write_synthetic_dataset(root, n_episodes=8, image_size=64, lengths=(16, 20), seed=2)

@@ -1,11 +1,15 @@
 """The privileged-BC ceiling benchmark: demos with true positions, an MLP, the evaluation runner."""
 
 import numpy as np
+import pytest
 
-from anchoralign.benchmarks.privileged_bc import (
+from experiments.privileged_bc import (
     FEATURES, PrivilegedDemos, collect_privileged, factory_for, fit, scene_features,
 )
 from anchoralign.sim.tabletop import sample_scene
+
+# A research probe (experiments/), not the product: its end-to-end runs are minutes on a CPU.
+pytestmark = pytest.mark.slow
 
 
 def test_chunks_repeat_the_last_action_within_each_episode():

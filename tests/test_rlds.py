@@ -19,7 +19,7 @@ from anchoralign.data.episodes import DatasetFormatError, EpisodeSource
 from anchoralign.data.rlds import tfrecord as tfr
 from anchoralign.data.rlds.example import Example, encode_example, parse_example
 from anchoralign.data.rlds.features import FeatureSpec, decode_tensor, num_steps, parse_features_json
-from anchoralign.data.rlds.fixtures import encode_libero_episode, libero_features_json, write_libero_rlds
+from anchoralign.testing.rlds import encode_libero_episode, libero_features_json, write_libero_rlds
 from anchoralign.data.rlds.reader import RLDSEpisodeSource
 
 NAME = "libero_spatial_no_noops"

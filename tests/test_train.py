@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+    from anchoralign.testing.lerobot import write_synthetic_dataset
 
     root = tmp_path_factory.mktemp("data") / "tiny"
     write_synthetic_dataset(root, n_episodes=3, image_size=64, lengths=(10, 14), codec="h264")

@@ -2,7 +2,10 @@
 
 import pytest
 
-from anchoralign.benchmarks.vision_needle import main, make_batch
+from experiments.vision_needle import main, make_batch
+
+# A research probe (experiments/), not the product: its end-to-end runs are minutes on a CPU.
+pytestmark = pytest.mark.slow
 
 
 def test_batches_put_the_colour_in_exactly_one_patch():

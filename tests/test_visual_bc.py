@@ -3,9 +3,12 @@
 import pytest
 import torch
 
-from anchoralign.benchmarks.visual_bc import FiLMCNNPolicy, main, target_words
+from experiments.visual_bc import FiLMCNNPolicy, main, target_words
 from anchoralign.data.collect import collect_demos
 from anchoralign.sim.tabletop.vocabulary import COLOURS, SHAPES
+
+# A research probe (experiments/), not the product: its end-to-end runs are minutes on a CPU.
+pytestmark = pytest.mark.slow
 
 
 def test_target_words_reads_the_instruction():
@@ -39,3 +42,4 @@ def test_one_dataset_trains_and_is_evaluated(tmp_path, capsys):
     assert "| demos (train) |" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no LeRobot dataset"):
         main(["--data", str(tmp_path / "nowhere")])
+

@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> None:
     root = Path(args["root"]) if "root" in args else default_data_dir() / "tabletop"
     tmp = None
     if not (root / "meta" / "info.json").is_file():
-        from anchoralign.data.lerobot.synthetic import write_synthetic_dataset
+        from anchoralign.testing.lerobot import write_synthetic_dataset
 
         tmp = tempfile.TemporaryDirectory()
         root = Path(tmp.name) / "synthetic"

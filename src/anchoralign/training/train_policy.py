@@ -37,7 +37,7 @@ def instantiate_named(node: DictConfig | None) -> list:
     return out
 
 
-def _meta(datamodule, batch_images: torch.Tensor) -> dict:
+def run_meta(datamodule, batch_images: torch.Tensor) -> dict:
     aug = getattr(datamodule, "augment", None)
     cams = tuple(getattr(getattr(datamodule, "source", None), "camera_names", ()) or ())
     return {
@@ -94,7 +94,7 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
         raise ValueError(f"the data has {sample.images.shape[0]} cameras, the backbone expects {policy.backbone.num_cameras}")
     objective = ObjectiveConfig(**OmegaConf.to_container(cfg.objective, resolve=True), ablation=str(cfg.ablation.name))
     optim = OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
-    meta = {**_meta(datamodule, sample.images), "label_space": objective.label_space}
+    meta = {**run_meta(datamodule, sample.images), "label_space": objective.label_space}
     from anchoralign.training.cotrain import build_cotrain, fit_fast_tokenizer
 
     # the co-training arms' inputs, built (and checked) before any training step

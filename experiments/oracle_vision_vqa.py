@@ -1,6 +1,6 @@
 """How far can the tiny VLM's language model get when vision is solved? (prints a table)
 
-    python -m anchoralign.benchmarks.oracle_vision_vqa [--corpus data/vqa] [--steps 3000] [--arms learned,sincos]
+    python -m experiments.oracle_vision_vqa [--corpus data/vqa] [--steps 3000] [--arms learned,sincos]
 
 The towers are replaced by `LabelVision`: each patch's token is an embedding of its true colour
 and kind (the corpus's instance labels through `data/vqa_patches.patch_targets`, on the towers'
@@ -76,7 +76,7 @@ def to_label_images(ds, grid: int = GRID) -> None:
     def up(t: torch.Tensor) -> torch.Tensor:
         return t.view(s, n, grid, grid).repeat_interleave(p, 2).repeat_interleave(p, 3)
 
-    col, kind = up(ds.patch_colour), up(ds.patch_kind)
+    col, kind = up(ds.dense["patch_colour"]), up(ds.dense["patch_kind"])
     ds.images = torch.stack([col, kind, torch.zeros_like(col)], 2).to(torch.uint8)
 
 

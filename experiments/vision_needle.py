@@ -1,6 +1,6 @@
 """Can a from-scratch tiny VLM learn to *look*? A minimal probe of its vision pathway (prints a table).
 
-    python -m anchoralign.benchmarks.vision_needle [--steps 400] [--spot 4] [--arms a,b,...]
+    python -m experiments.vision_needle [--steps 400] [--spot 4] [--arms a,b,...]
 
 Task: a grey 64x64 front image with one coloured square (`--spot` pixels, centred in a random
 8x8 patch; the wrist image is blank); 8 colours, so chance is 12.5%. A linear head on the last

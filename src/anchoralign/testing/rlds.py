@@ -184,7 +184,7 @@ def write_libero_rlds(
         paths.append(p)
     info = {
         "citation": "",
-        "description": "Tiny LIBERO-like fixture written by anchoralign.data.rlds.fixtures.",
+        "description": "Tiny LIBERO-like fixture written by anchoralign.testing.rlds.",
         "fileFormat": "tfrecord",
         "moduleName": f"{builder_name}.{builder_name}_dataset_builder",
         "name": builder_name,

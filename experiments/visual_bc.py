@@ -1,6 +1,6 @@
 """How far does behaviour cloning from the images get without a VLM? (prints a table)
 
-    python -m anchoralign.benchmarks.visual_bc [--data data/tabletop[,PATH...]] [--steps 5000] [--episodes 50]
+    python -m experiments.visual_bc [--data data/tabletop[,PATH...]] [--steps 5000] [--episodes 50]
 
 A small CNN reads both cameras (the training datamodule's batches, with VLA-Adapter's
 augmentation), FiLM-conditioned on the instruction's target colour and shape words (one-hot; no
@@ -95,9 +95,9 @@ def make_datamodule(root: str | Path, batch_size: int, num_workers: int, seed: i
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
 
-    from anchoralign.benchmarks.train_cost import CONF_DIR
+    from anchoralign.paths import conf_dir
 
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(config_name="train", overrides=[f"data.root={Path(root).resolve()}", f"data.batch_size={batch_size}",
                                                       f"data.num_workers={num_workers}", f"seed={seed}", "data.collect=null"])
     dm = instantiate(cfg.data)
@@ -140,7 +140,7 @@ def fit(dm, steps: int, lr: float = 3e-4, seed: int = 0, log_every: int = 500) -
 def main(argv: list[str] | None = None) -> list[dict]:
     from anchoralign.evaluation.runner import evaluate
     from anchoralign.models.rollout import VLARolloutPolicy
-    from anchoralign.training.train_policy import _meta
+    from anchoralign.training.train_policy import run_meta
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="data/tabletop", help="comma-separated LeRobot dataset folders (one row each)")
@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         dm = make_datamodule(root, args.batch_size, args.loader_workers, args.seed)
         model, train_l1, val_l1 = fit(dm, args.steps, lr=args.lr, seed=args.seed)
         train_s = time.perf_counter() - t0
-        meta = _meta(dm, dm.train_set[0].images)  # what train.py records: cameras, image size, eval crop
+        meta = run_meta(dm, dm.train_set[0].images)  # what train.py records: cameras, image size, eval crop
         policy = VLARolloutPolicy(model, dm.norm_stats, meta=meta, name="visual_bc")
         res = evaluate(policy, "tabletop", episodes=args.episodes, workers=args.workers, progress=True,
                        checkpoint_name=f"visual_bc_{root.name}", measure_alignment=False)

@@ -1,6 +1,6 @@
 """Reader throughput on a LIBERO-sized fixture (256×256 JPEG frames, two cameras); prints a table.
 
-    python -m anchoralign.data.rlds.bench [--episodes 8] [--steps 120] [--size 256]
+    python -m anchoralign.benchmarks.rlds_reader [--episodes 8] [--steps 120] [--size 256]
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 
 from anchoralign.data.rlds import tfrecord as tfr
 from anchoralign.data.rlds.example import parse_example
-from anchoralign.data.rlds.fixtures import write_libero_rlds
+from anchoralign.testing.rlds import write_libero_rlds
 from anchoralign.data.rlds.reader import RLDSEpisodeSource
 
 

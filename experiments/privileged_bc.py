@@ -1,6 +1,6 @@
 """How far can behaviour cloning get on the embedded demos when perception is solved? (prints a table)
 
-    python -m anchoralign.benchmarks.privileged_bc [--demos 50,100,200] [--episodes 50] [--steps 4000]
+    python -m experiments.privileged_bc [--demos 50,100,200] [--episodes 50] [--steps 4000]
 
 An MLP reads the proprio plus the true target-object and plate positions (what the scripted expert
 reads; no images) and predicts the K-action chunk with the Bridge Attention head's L1 loss. It is
