@@ -22,7 +22,8 @@ def test_asset_is_self_contained_and_small():
     size = sum(p.stat().st_size for p in d.rglob("*") if p.is_file())
     assert size < 8 * 2**20
     cfg = json.loads((d / "config.json").read_text())
-    assert cfg["family"] == "prismatic" and cfg["num_cameras"] == 2 and cfg["image_size"] == 64
+    assert cfg["family"] == "prismatic" and cfg["num_cameras"] == 2 and cfg["image_size"] == 128
+    assert cfg["conv_stem"] == [16, 32, 64] and cfg["coord_channels"]  # conf/experiment/pretrain_vlm.yaml's towers
 
 
 def test_tiny_sizes(shipped):
@@ -40,14 +41,18 @@ def test_shipped_weights_are_pretrained(shipped, tmp_path):
     from anchoralign.evaluation.vqa import images_to_tensor
 
     rec = json.loads((tiny_vlm_asset_dir() / "pretrain_metrics.json").read_text())
-    assert rec["steps"] > 0 and 0.0 <= rec["accuracy"] <= 1.0
+    assert rec["steps"] > 0 and 0.0 <= rec["accuracy"] <= 1.0 and rec["per_type"]["colour"] > 0.95
     # language-only facts (qtype "word") need no perception, but the images are the world's renders:
     # pure noise is far outside what the model saw and derails its end-of-answer token
-    collect_vqa(2, tmp_path / "vqa", seed=5, heldout_fraction=0.5, progress=False)
-    corpus = VQACorpus(tmp_path / "vqa", "train")
+    collect_vqa(6, tmp_path / "vqa", seed=5, image_size=128, heldout_fraction=0.5, progress=False)
+    corpus = VQACorpus(tmp_path / "vqa", "all")
     imgs = images_to_tensor(corpus[0].images).unsqueeze(0)
     questions = ["what number comes after three ?", "what grows in a forest ?", "what does a piano play ?"]
     assert shipped.generate(imgs.expand(3, -1, -1, -1, -1), questions) == ["four", "tree", "music"]
+    # perception: the colour and shape questions of six scenes it never saw (99 % of each type held out)
+    seen = [item for item in corpus if item.qtype in ("colour", "shape")]
+    answers = [shipped.generate(images_to_tensor(it.images).unsqueeze(0), [it.question])[0] for it in seen]
+    assert len(seen) >= 12 and sum(a == it.answer for a, it in zip(answers, seen)) >= len(seen) - 1
 
 
 def test_factory_builds_the_default_backbone():
