@@ -16,7 +16,7 @@ defaults:
   - paths: default
   - hydra: default
   - optional local: default
-  # Experiments are an opt-in overlay appended at the end by `+experiment=NAME` (DESIGN.md §1).
+  # Experiments are an opt-in overlay appended at the end by `+experiment=NAME` (docs/design.md §2).
   # An `experiment: null` entry here would make Hydra refuse `+experiment=NAME` ("Multiple values").
 
 task: policy              # policy | pretrain_vlm (+experiment=pretrain_vlm)

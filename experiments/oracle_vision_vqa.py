@@ -120,7 +120,7 @@ def run_arm(arm: str, train, held, steps: int, lr: float, scenes_per_batch: int,
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    from anchoralign.training.pretrain_vlm import _load_split
+    from anchoralign.training.pretrain_vlm import load_split
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--corpus", default="data/vqa", help="a VQA corpus with segmentation (format version 2), 64 px")
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = ap.parse_args(argv)
     arms = parse_arms(args.arms, ARMS)
     torch.set_num_threads(1)
-    train, held = _load_split(args.corpus, "train", patch_grid=GRID), _load_split(args.corpus, "heldout", patch_grid=GRID)
+    train, held = load_split(args.corpus, "train", patch_grid=GRID), load_split(args.corpus, "heldout", patch_grid=GRID)
     to_label_images(train)
     to_label_images(held)
     rows = [run_arm(a, train, held, args.steps, args.lr, args.scenes_per_batch, args.eval_every, args.eval_items,

@@ -132,10 +132,8 @@ def test_one_home_per_constant(name):
 
 
 REPO = PKG.parents[1]
-# Files that still cite design notes outside the repository; lead-owned this session (their text was being
-# rewritten), each to be pointed at docs/design.md: train.yaml -> §2, prismatic.py -> §6.1-6.3, vqa.py -> §4.
-OUTSIDE_CITATIONS_ALLOWED = {"conf/train.yaml", "src/anchoralign/models/backbones/prismatic.py",
-                             "src/anchoralign/sim/tabletop/vqa.py"}
+# Files that may cite design notes outside the repository (none: every citation names docs/design.md).
+OUTSIDE_CITATIONS_ALLOWED: set[str] = set()
 
 
 def _cited_files() -> list[Path]:

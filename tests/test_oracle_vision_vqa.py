@@ -5,7 +5,7 @@ import torch
 
 from experiments.oracle_vision_vqa import ARMS, GRID, LabelVision, main, sincos_2d, to_label_images
 from anchoralign.data.vqa import collect_vqa
-from anchoralign.training.pretrain_vlm import _load_split
+from anchoralign.training.pretrain_vlm import load_split
 
 # A research probe (experiments/), not the product: its end-to-end runs are minutes on a CPU.
 pytestmark = pytest.mark.slow
@@ -19,10 +19,10 @@ def corpus(tmp_path_factory):
 
 
 def test_label_images_carry_the_patch_targets(corpus):
-    ds = _load_split(corpus, "train", patch_grid=GRID)
+    ds = load_split(corpus, "train", patch_grid=GRID)
     to_label_images(ds)
     assert ds.images.shape[2:] == (3, 32, 32) and ds.images.dtype == torch.uint8
-    assert int(ds.patch_kind.max()) > 0  # objects are labelled, not only background
+    assert int(ds.dense["patch_kind"].max()) > 0  # objects are labelled, not only background
     vision = LabelVision(4, GRID, 64, 64, "learned")
     images = ds.collate(list(range(len(ds))))["images"]  # float in [0, 1], as training feeds them
     seen = []
@@ -30,7 +30,7 @@ def test_label_images_carry_the_patch_targets(corpus):
     vision.kind.forward = lambda ids: seen.append(ids) or torch.zeros(*ids.shape, 4)
     vision(images.flatten(0, 1))
     n = images.shape[0]
-    assert torch.equal(seen[0].reshape(n, -1), ds.patch_colour) and torch.equal(seen[1].reshape(n, -1), ds.patch_kind)
+    assert torch.equal(seen[0].reshape(n, -1), ds.dense["patch_colour"]) and torch.equal(seen[1].reshape(n, -1), ds.dense["patch_kind"])
 
 
 def test_sincos_positions_are_distinct_and_fixed():

@@ -28,7 +28,7 @@ augment:                   # VLA-Adapter's; train split only. `data.augment=null
   hue: 0.05
 collect:                   # used only when root holds no dataset
   # BC with the true object positions reaches 76 % on `tabletop` from 50 demos, 90 % from 100
-  # (python -m anchoralign.benchmarks.privileged_bc): 50 would cap any policy below the 80 % target.
+  # (python -m experiments.privileged_bc): 50 would cap any policy below the 80 % target.
   n_episodes: 100
   seed: 0
   image_size: 128          # = the tiny VLM's input size

@@ -44,7 +44,7 @@ pretrain:
   scenes_per_batch: 8          # a batch is 8 scenes x ~19 questions, packed one sequence per scene
   eval_batch_size: 128
   max_eval_questions: null
-  lr: 1.0e-3                    # at 3e-3 the vision-needle probe stayed at chance (benchmarks/vision_needle.py)
+  lr: 1.0e-3                    # at 3e-3 the vision-needle probe stayed at chance (experiments/vision_needle.py)
   vision_lr_scale: 0.3          # stage 2: towers + projector at 0.3x (the dense terms keep the projector in place)
   patch_loss_weight: 1.0        # dense per-patch colour / kind / 3-D position targets on the projected patches
   geometry_loss_weight: 1.0     # the 3-D position + height term's weight inside the dense loss

@@ -41,38 +41,14 @@ from hydra.utils import instantiate
 
 from anchoralign.data.schema import CAMERAS
 from anchoralign.evaluation.vqa import VQAExample, images_to_tensor, open_corpus, score_examples
+from anchoralign.paths import resolve_path, run_dir
 from anchoralign.training.resume import resolve_ckpt_path
 from anchoralign.training.train_policy import instantiate_named
 
 
-def resolve_path(p: str | Path) -> Path:
-    """Relative paths are relative to where the command was started (Hydra may change cwd)."""
-    p = Path(str(p))
-    if p.is_absolute():
-        return p
-    try:
-        from hydra.utils import get_original_cwd
-
-        return Path(get_original_cwd()) / p
-    except (ImportError, ValueError):
-        return Path.cwd() / p
-
-
 def run_dir_from_cfg(cfg) -> Path:
-    out = cfg.get("out_dir") if hasattr(cfg, "get") else None  # explicit (scripts, tests)
-    if not out:
-        try:
-            out = cfg.paths.output_dir
-        except Exception:  # noqa: BLE001 - no paths group, or ${hydra:...} outside a Hydra app
-            out = None
-    if not out:
-        try:
-            from hydra.core.hydra_config import HydraConfig
-
-            out = HydraConfig.get().runtime.output_dir
-        except (ImportError, ValueError):
-            out = Path.cwd() / "outputs" / time.strftime("pretrain_vlm_%Y%m%d_%H%M%S")
-    out = Path(str(out))
+    """The run directory (anchoralign.paths.run_dir), created; a timestamped one outside any app."""
+    out = run_dir(cfg, fallback=Path.cwd() / "outputs" / time.strftime("pretrain_vlm_%Y%m%d_%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
     return out
 
@@ -276,7 +252,7 @@ class VLMPretrainModule(L.LightningModule):
     def configure_optimizers(self):
         # groups: (vision side?, decayed?). Once the LM trains, towers + projector run at lr * vision_lr_scale:
         # at full lr a randomly initialised projector washed the image signal out before the LM had
-        # learnt to attend to it (benchmarks/vision_needle.py, trainable_towers).
+        # learnt to attend to it (experiments/vision_needle.py, trainable_towers).
         groups: dict[tuple[bool, bool], list] = {}
         for n, p in self.named_parameters():
             n = n.removeprefix("backbone.")
@@ -314,7 +290,7 @@ def ensure_corpus(pc) -> Path:
     return path
 
 
-def _load_split(path: Path, split: str, limit: int | None = None, patch_grid: int | None = None) -> SceneQADataset:
+def load_split(path: Path, split: str, limit: int | None = None, patch_grid: int | None = None) -> SceneQADataset:
     return SceneQADataset(open_corpus(path, split), limit_items=limit, patch_grid=patch_grid)
 
 
@@ -347,8 +323,8 @@ def run_pretrain(cfg) -> dict:
     patch_w = float(pc.get("patch_loss_weight", 0.0))
     # the dense targets live on the LM's vision-token grid (after any patch merge)
     grid = math.isqrt(backbone.num_vision_tokens // backbone.num_cameras) if patch_w > 0 else None
-    train = _load_split(corpus, pc.train_split, pc.get("max_train_items"), grid)
-    val = _load_split(corpus, pc.eval_split, pc.get("max_eval_items"), grid)
+    train = load_split(corpus, pc.train_split, pc.get("max_train_items"), grid)
+    val = load_split(corpus, pc.eval_split, pc.get("max_eval_items"), grid)
     print(f"[pretrain_vlm] corpus {corpus}: {train.num_questions} train questions ({len(train)} scenes), "
           f"{val.num_questions} {pc.eval_split} questions ({len(val)} scenes)")
     max_steps = int(cfg.trainer.max_steps)

@@ -1,4 +1,4 @@
-"""The Prismatic-style composite VLM, VLA-Adapter's backbone (vla_adapter_starvla.md §1.1-1.3).
+"""The Prismatic-style composite VLM, VLA-Adapter's backbone (docs/design.md §6).
 
 Two vision towers (transformers' DINOv2 and SigLIP) read every camera image; each returns the
 output of its second-to-last block (`vision_feature_layer=-2`) without prefix tokens, and the two

@@ -1,6 +1,6 @@
 """Questions, answers and captions about tabletop scenes (the tiny VLM's pretraining corpus).
 
-Spatial words use the robot's frame, the same frame as the action convention (DESIGN.md §4):
+Spatial words use the robot's frame, the same frame as the action convention (docs/design.md §4):
   left / right     = +y / -y            ("left of" = larger y)
   forward/backward = +x / -x            ("in front of" = larger x, further from the robot base;
                                          "behind" = smaller x, nearer the robot)
