@@ -104,6 +104,9 @@ def test_dense_patch_loss_reaches_only_the_vision_side_and_learns(tmp_path):
     ds = SceneQADataset(VQACorpus(tmp_path / "c", "all"), patch_grid=8)
     batch = ds.collate([0, 1, 2])
     assert batch["patch_kind"].shape == batch["patch_colour"].shape == (3, 2 * 64)
+    assert batch["patch_geometry"].shape == (3, 2 * 64, 4) and batch["object_weights"].shape == (3, 2, 8, 64)
+    seen = batch["object_shape"] >= 0  # each visible object's pooling weights sum to one over its camera's patches
+    assert seen.any() and torch.allclose(batch["object_weights"][seen].sum(-1), torch.ones(int(seen.sum())))
     assert 0 < (batch["patch_kind"] > 0).float().mean() < 0.5  # objects, plate, gripper: a minority of patches
     torch.manual_seed(0)
     m = VLMPretrainModule(build_tiny_vlm(seed=0), lr=3e-3, patch_loss_weight=1.0)

@@ -33,11 +33,10 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
+from hydra.utils import instantiate
 from torch import nn
 from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset
-
-from hydra.utils import instantiate
 
 from anchoralign.data.schema import CAMERAS
 from anchoralign.evaluation.vqa import VQAExample, images_to_tensor, open_corpus, score_examples
@@ -89,15 +88,12 @@ class SceneQADataset(Dataset):
             cols: dict[str, list[np.ndarray]] = {k: [] for k in DENSE_KEYS}
             for sid in self.scene_ids:
                 seg, scene = corpus.segmentation(sid), corpus.scene(sid)
-                per_cam = [(patch_targets(seg[c], scene, patch_grid), patch_geometry(seg[c], scene, patch_grid),
-                            object_patch_weights(seg[c], scene, patch_grid)) for c in CAMERAS]
-                for key, pick in (("patch_colour", lambda t: t[0][0]), ("patch_kind", lambda t: t[0][1]),
-                                  ("patch_geometry", lambda t: t[1][0]), ("patch_geometry_mask", lambda t: t[1][1])):
-                    cols[key].append(np.concatenate([pick(t) for t in per_cam]))
-                # objects per camera: pooling weights over that camera's patches, shape and colour ids
-                cols["object_weights"].append(np.stack([t[2][0] for t in per_cam]))
-                cols["object_shape"].append(np.stack([t[2][1] for t in per_cam]))
-                cols["object_colour"].append(np.stack([t[2][2] for t in per_cam]))
+                # per camera, in DENSE_KEYS order: the per-patch targets, then the per-object ones
+                per_cam = [(*patch_targets(seg[c], scene, patch_grid), *patch_geometry(seg[c], scene, patch_grid),
+                            *object_patch_weights(seg[c], scene, patch_grid)) for c in CAMERAS]
+                for k, key in enumerate(DENSE_KEYS):
+                    parts = [t[k] for t in per_cam]  # patches concatenate over cameras; objects stack per camera
+                    cols[key].append(np.concatenate(parts) if key.startswith("patch_") else np.stack(parts))
             self.dense = {k: torch.from_numpy(np.stack(v)) for k, v in cols.items()}
 
     def __len__(self) -> int:
