@@ -22,26 +22,23 @@ FLOORS = ("sim", "data", "models", "objectives", "training", "serving", "evaluat
 LEAVES = ("benchmarks", "testing")
 BASE = -1  # anchoralign/__init__.py, anchoralign/paths.py
 
-# Known debt, each entry "importer module -> imported name" with its reason. Lead-owned files were
-# being rewritten by the project lead in the session that added this test, so their imports could
-# not be changed then; each entry names the fix. An entry that no longer matches fails the test,
-# so the list only shrinks.
+# Known debt (issue 21), each entry "importer module -> imported name" with its reason; the comment
+# above each group names the fix. An entry that no longer matches fails the test, so the list only
+# shrinks.
 ALLOWED: dict[tuple[str, str], str] = {
-    # training/pretrain_vlm.py reads the VQA corpus and scores it through evaluation/vqa.py: lead-owned this
-    # session. Fix: the VQA data/scoring core (VQAExample, open_corpus, images_to_tensor, score_examples,
+    # training/pretrain_vlm.py reads the VQA corpus and scores it through evaluation/vqa.py. Fix: the VQA data/scoring core (VQAExample, open_corpus, images_to_tensor, score_examples,
     # vqa_results) to one VQA home at the data/models floor, which evaluation/vqa.py then imports.
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.VQAExample"): "lead-owned this session",
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.images_to_tensor"): "lead-owned this session",
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.open_corpus"): "lead-owned this session",
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.score_examples"): "lead-owned this session",
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.vqa_results"): "lead-owned this session",
+    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.VQAExample"): "pretraining scores VQA through evaluation",
+    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.images_to_tensor"): "pretraining scores VQA through evaluation",
+    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.open_corpus"): "pretraining scores VQA through evaluation",
+    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.score_examples"): "pretraining scores VQA through evaluation",
+    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.vqa_results"): "pretraining scores VQA through evaluation",
     # The Meta-World collector writes a LeRobot dataset, so it belongs on the data floor beside
-    # data/collect.py, which calls it at this path and defines `_positive_int`: lead-owned this session.
-    # Fix: move it to data/ and make `positive_int` public, in one change with data/collect.py.
-    ("anchoralign.sim.metaworld.collect", "anchoralign.data.collect._positive_int"): "lead-owned this session",
-    ("anchoralign.sim.metaworld.collect", "anchoralign.data.collect.check_output_dir"): "lead-owned this session",
-    ("anchoralign.sim.metaworld.collect", "anchoralign.data.lerobot.layout.IMAGE_PREFIX"): "lead-owned this session",
-    ("anchoralign.sim.metaworld.collect", "anchoralign.data.lerobot.writer.LeRobotWriter"): "lead-owned this session",
+    # data/collect.py, which calls it at this path and defines `_positive_int`. Fix: move it to data/ and make `positive_int` public, in one change with data/collect.py.
+    ("anchoralign.sim.metaworld.collect", "anchoralign.data.collect._positive_int"): "a data-floor collector living under sim",
+    ("anchoralign.sim.metaworld.collect", "anchoralign.data.collect.check_output_dir"): "a data-floor collector living under sim",
+    ("anchoralign.sim.metaworld.collect", "anchoralign.data.lerobot.layout.IMAGE_PREFIX"): "a data-floor collector living under sim",
+    ("anchoralign.sim.metaworld.collect", "anchoralign.data.lerobot.writer.LeRobotWriter"): "a data-floor collector living under sim",
     # The training entry point evaluates the finished policy in the same job (train.py's eval block).
     # Fix: the train-then-evaluate sequence to the entry point's floor (an `eval` group run after fit).
     ("anchoralign.training.train_policy", "anchoralign.evaluation.runner.evaluate"): "train.py evaluates at the end",
