@@ -64,7 +64,9 @@ write_conf() {
   fi
   local host cpus mem_mb
   host=$(hostname -s)
-  cpus=$(nproc)
+  # nproc honours OMP_NUM_THREADS (a shell with OMP_NUM_THREADS=1 would give a 1-CPU node that can
+  # never start the 2-task DDP job); the node has what the process may run on
+  cpus=$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)
   # slurmd drains a node that claims more memory than it has: leave 1 GiB to the system.
   mem_mb=$(($(awk '/^MemTotal:/ {print $2}' /proc/meminfo) / 1024 - 1024))
   mkdir -p /etc/slurm /var/spool/slurmctld /var/spool/slurmd "$LOG" "$RUN"
@@ -134,7 +136,7 @@ start() {
   alive "$CTLD_PID" || die "slurmctld exited; see $LOG/slurmctld.log"
   alive "$SLURMD_PID" || die "slurmd exited; see $LOG/slurmd.log"
   wait_idle
-  echo "local SLURM up: partition $PARTITION on $(hostname -s) ($(nproc) CPUs); slurmctld $(cat "$CTLD_PID"), slurmd $(cat "$SLURMD_PID")"
+  echo "local SLURM up: partition $PARTITION on $(hostname -s) ($(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc) CPUs); slurmctld $(cat "$CTLD_PID"), slurmd $(cat "$SLURMD_PID")"
 }
 
 stop_pid() {  # stop_pid NAME PIDFILE
