@@ -28,6 +28,7 @@ import numpy as np
 
 from anchoralign.analysis.aggregate import Aggregate, ArmStats, Stat, aggregate
 from anchoralign.analysis.claims import ARM_LABELS, PAPER_CLAIMS, Claim, claims_markdown, fmt_stat, judge_all
+from anchoralign.analysis.report import json_clean
 
 SUITES = (  # (column, metric)
     ("tabletop (clean)", "eval/tabletop/pooled"),
@@ -375,21 +376,11 @@ def build_report(dir: str | Path, claims: Sequence[Claim] = PAPER_CLAIMS, train_
     return "\n".join(md), figs, data
 
 
-def _clean(o: Any) -> Any:
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    return o
-
-
 def write_report(md: str, figs: dict[str, Any], data: dict[str, Any], out: Path, tensorboard: bool = True) -> None:
     plt = _plt()
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.md").write_text(md.rstrip() + "\n")
-    (out / "report.json").write_text(json.dumps(_clean(data), indent=2, default=str) + "\n")
+    (out / "report.json").write_text(json.dumps(json_clean(data), indent=2, default=str) + "\n")
     for stem, fig in figs.items():
         fig.savefig(out / f"{stem}.png", dpi=120, bbox_inches="tight")
     if tensorboard:

@@ -39,21 +39,21 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
-def _clean(o: Any) -> Any:
+def json_clean(o: Any) -> Any:
     """NaN/inf are not JSON; write them as null (the Markdown says 'undefined')."""
     if isinstance(o, float) and not math.isfinite(o):
         return None
     if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
+        return {k: json_clean(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
+        return [json_clean(v) for v in o]
     return o
 
 
 def write_result(result: AnalysisResult, out_dir: str | Path, tensorboard: bool = True) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(_clean(result.data), indent=2, default=_json_default))
+    (out / "results.json").write_text(json.dumps(json_clean(result.data), indent=2, default=_json_default))
     (out / "results.md").write_text(result.markdown.rstrip() + "\n")
     import matplotlib
 
