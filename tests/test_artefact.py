@@ -16,7 +16,6 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from anchoralign.data.normalize import NormStats
 from anchoralign.models import artefact
 from anchoralign.models.artefact import PolicyLoadError, load_policy
 from anchoralign.models.policy import build_policy
@@ -24,23 +23,12 @@ from anchoralign.models.rollout import VLARolloutPolicy, load_rollout_policy
 from anchoralign.training.export import export_policy
 
 sys.path.insert(0, str(Path(__file__).parent))
+from _policy_inputs import Obs, stats  # noqa: E402
 from _runs import REPO, env  # noqa: E402
 
 LORA = {"enabled": True, "r": 4, "alpha": 8}
 HEAD = {"_target_": "anchoralign.models.heads.BridgeAttentionHead", "_partial_": True, "chunk_size": 8, "num_heads": 4}
 META = {"cameras": ["front", "wrist"], "image_size": 64, "crop_area": 0.9}
-
-
-def stats():
-    return NormStats(action_q01=[-0.5] * 6 + [0], action_q99=[0.5] * 6 + [1], proprio_q01=[-1] * 8, proprio_q99=[1] * 8)
-
-
-class Obs:
-    def __init__(self, seed=0, size=64):
-        rng = np.random.default_rng(seed)
-        self.images = {c: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for c in ("front", "wrist")}
-        self.proprio = rng.normal(0, 0.3, 8).astype(np.float32)
-        self.instruction = "pick up the red mug and place it on the plate"
 
 
 def _tiny_folder(path: Path) -> dict:
@@ -78,7 +66,7 @@ _FRESH = """
 import json, sys
 import numpy as np
 sys.path.insert(0, {tests!r})
-from test_artefact import Obs
+from _policy_inputs import Obs
 from anchoralign.models.rollout import load_rollout_policy
 out = {{}}
 for name, path in json.loads(sys.argv[1]).items():

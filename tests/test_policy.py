@@ -7,7 +7,6 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from anchoralign.data.normalize import NormStats
 from anchoralign.data.schema import Batch
 from anchoralign.evaluation.policy_api import RolloutPolicy
 from anchoralign.models.heads import BridgeAttentionHead, FlowMatchingDiTHead, OFTMLPHead
@@ -15,6 +14,8 @@ from anchoralign.models.policy import VLAPolicy, build_policy, load_rollout_poli
 from anchoralign.models.rollout import PolicyLoadError, VLARolloutPolicy
 from anchoralign.training.export import export_policy
 from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
+
+from _policy_inputs import Obs, stats  # noqa: E402  (tests/ is on sys.path)
 
 LORA = {"enabled": True, "r": 4, "alpha": 8}
 CONFIG = {
@@ -40,18 +41,6 @@ def batch(B=3, K=8):
                  instructions=["pick up the red mug and place it on the plate", "pick up the cube", "place it"][:B],
                  proprio=torch.randn(B, 8, generator=g), actions=a, action_is_pad=torch.zeros(B, K, dtype=torch.bool),
                  episode_index=torch.arange(B), frame_index=torch.zeros(B, dtype=torch.long))
-
-
-def stats():
-    return NormStats(action_q01=[-0.5] * 6 + [0], action_q99=[0.5] * 6 + [1], proprio_q01=[-1] * 8, proprio_q99=[1] * 8)
-
-
-class Obs:
-    def __init__(self, seed=0, size=64):
-        rng = np.random.default_rng(seed)
-        self.images = {c: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for c in ("front", "wrist")}
-        self.proprio = rng.normal(0, 0.3, 8).astype(np.float32)
-        self.instruction = "pick up the red mug and place it on the plate"
 
 
 def test_forward_outputs(policy):
