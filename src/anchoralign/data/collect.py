@@ -194,14 +194,16 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
     from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
 
     t_start = time.perf_counter()
-    env = TabletopEnv(TabletopConfig(image_size=image_size, max_steps=max_steps, split="train"))
-    cams = {IMAGE_PREFIX + c: (image_size, image_size) for c in env.cfg.cameras}
+    env_cfg = TabletopConfig(image_size=image_size, max_steps=max_steps, split="train")
+    # with worker processes the parent only encodes and writes: no simulator (or GL context) here
+    env = TabletopEnv(env_cfg) if workers == 1 else None
+    cams = {IMAGE_PREFIX + c: (image_size, image_size) for c in env_cfg.cameras}
     tried = kept = steps = frames = 0
     sim_time = 0.0
     kept_seeds: list[int] = []
     seeds = (seed * EPISODE_SEED_STRIDE + k for k in range(max_tries))
     try:
-        with LeRobotWriter(path, cams, fps=env.cfg.control_freq, codec=codec, crf=crf, overwrite=overwrite) as w, \
+        with LeRobotWriter(path, cams, fps=env_cfg.control_freq, codec=codec, crf=crf, overwrite=overwrite) as w, \
                 tqdm(total=n_episodes, desc="collect demos", unit="ep", disable=not progress) as bar:
             t0 = time.perf_counter()
             for ep_seed, ep, instruction in _episodes_in_order(env, seeds, workers, image_size, max_steps):
@@ -224,7 +226,8 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
             if kept < n_episodes:
                 print(f"warning: kept only {kept}/{n_episodes} episodes after max_tries={max_tries} attempts")
     finally:
-        env.close()
+        if env is not None:
+            env.close()
     summary = CollectSummary(
         kind="demos", out=str(path), episodes_tried=tried, episodes_kept=kept,
         expert_success_rate=kept / tried, frames=frames, wall_time_s=time.perf_counter() - t_start,
