@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar
 
+import mujoco
 import numpy as np
 
 MAX_LEVEL = 5
@@ -169,25 +170,31 @@ def unit_sphere(rng: np.random.Generator, dim: int) -> np.ndarray:
     return v / max(np.linalg.norm(v), 1e-12)
 
 
+# Quaternions are MuJoCo's (w, x, y, z); the arithmetic is MuJoCo's own (mju_*), wrapped to return arrays.
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of wxyz quaternions."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ])
+    """Hamilton product a * b."""
+    out = np.empty(4)
+    mujoco.mju_mulQuat(out, np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+    return out
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """The conjugate (the inverse of a unit quaternion)."""
+    out = np.empty(4)
+    mujoco.mju_negQuat(out, np.asarray(q, dtype=float))
+    return out
 
 
 def axis_angle_quat(axis: np.ndarray, angle: float) -> np.ndarray:
+    """The rotation by `angle` radians about `axis` (normalised here)."""
     axis = np.asarray(axis, dtype=float)
-    axis = axis / np.linalg.norm(axis)
-    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+    out = np.empty(4)
+    mujoco.mju_axisAngle2Quat(out, axis / np.linalg.norm(axis), float(angle))
+    return out
 
 
 def rotate_vec(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    qv = np.concatenate([[0.0], v])
-    qc = q * np.array([1, -1, -1, -1])
-    return quat_mul(quat_mul(q, qv), qc)[1:]
+    """v rotated by the unit quaternion q."""
+    out = np.empty(3)
+    mujoco.mju_rotVecQuat(out, np.asarray(v, dtype=float), np.asarray(q, dtype=float))
+    return out

@@ -14,7 +14,7 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from .base import Perturbation, PerturbationError, SimContext, axis_angle_quat, quat_mul, rotate_vec
+from .base import Perturbation, PerturbationError, SimContext, axis_angle_quat, quat_conj, quat_mul, rotate_vec
 
 CAMERA_MODES = ("azimuth", "elevation", "distance", "jitter")
 
@@ -78,7 +78,7 @@ class Camera(Perturbation):
             self.params.update(mode=mode, yaw_deg=math.degrees(yaw), pitch_deg=math.degrees(pitch))
         else:
             raise PerturbationError(f"camera mode must be one of {CAMERA_MODES}, got {mode!r}")
-        binv = bquat * np.array([1, -1, -1, -1])
+        binv = quat_conj(bquat)
         m.cam_pos[cid] = rotate_vec(binv, pos_w - bpos)
         q = quat_mul(binv, quat_w)
         m.cam_quat[cid] = q / np.linalg.norm(q)

@@ -36,13 +36,8 @@ def _rot_error(r_goal: np.ndarray, r: np.ndarray) -> np.ndarray:
     """World-frame axis-angle taking r to r_goal (robosuite's OSC rotation delta is world-frame)."""
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, (r_goal @ r.T).flatten())
-    if q[0] < 0:
-        q = -q
     v = np.zeros(3)
-    angle = 2.0 * math.atan2(np.linalg.norm(q[1:]), q[0])
-    n = np.linalg.norm(q[1:])
-    if n > 1e-9:
-        v = q[1:] / n * angle
+    mujoco.mju_quat2Vel(v, q, 1.0)  # axis * angle, the angle wrapped to [-pi, pi]
     return v
 
 
