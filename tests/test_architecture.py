@@ -33,12 +33,6 @@ ALLOWED: dict[tuple[str, str], str] = {
     ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.open_corpus"): "pretraining scores VQA through evaluation",
     ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.score_examples"): "pretraining scores VQA through evaluation",
     ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.vqa_results"): "pretraining scores VQA through evaluation",
-    # The Meta-World collector writes a LeRobot dataset, so it belongs on the data floor beside
-    # data/collect.py, which calls it at this path and defines `_positive_int`. Fix: move it to data/ and make `positive_int` public, in one change with data/collect.py.
-    ("anchoralign.sim.metaworld.collect", "anchoralign.data.collect._positive_int"): "a data-floor collector living under sim",
-    ("anchoralign.sim.metaworld.collect", "anchoralign.data.collect.check_output_dir"): "a data-floor collector living under sim",
-    ("anchoralign.sim.metaworld.collect", "anchoralign.data.lerobot.layout.IMAGE_PREFIX"): "a data-floor collector living under sim",
-    ("anchoralign.sim.metaworld.collect", "anchoralign.data.lerobot.writer.LeRobotWriter"): "a data-floor collector living under sim",
     # The training entry point evaluates the finished policy in the same job (train.py's eval block).
     # Fix: the train-then-evaluate sequence to the entry point's floor (an `eval` group run after fit).
     ("anchoralign.training.train_policy", "anchoralign.evaluation.runner.evaluate"): "train.py evaluates at the end",

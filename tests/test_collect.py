@@ -122,6 +122,22 @@ def test_real_world_one_episode(tmp_path):
     assert g.min() >= 0 and g.max() <= 1  # project gripper convention
 
 
+
+@pytest.mark.mujoco
+def test_metaworld_one_episode_through_collect_py(tmp_path):
+    """`collect.py benchmark=metaworld`: the data floor drives Meta-World's scripted expert and writes LeRobot."""
+    pytest.importorskip("metaworld")
+    from anchoralign.data.collect import run_collect
+
+    out = tmp_path / "mw"
+    s = run_collect({"benchmark": {"name": "metaworld", "suites": ["reach-v3"]}, "n_episodes": 1, "out": str(out),
+                     "image_size": 32, "max_steps": 150, "progress": False})
+    assert s["kind"] == "metaworld" and s["episodes_kept"] == 1 and s["per_task_success"]["reach-v3"] > 0
+    assert check_dataset(out).ok
+    assert json.loads((out / SUMMARY_FILE).read_text())["episodes_kept"] == 1
+    src = LeRobotSource(out)
+    assert src.episode_length(0) == s["frames"] and src.actions(0).shape[1] == 7
+
 def test_interrupted_collection_leaves_nothing_complete(tmp_path, monkeypatch):
     class InterruptedEnv(FakeEnv):
         def reset(self, seed):

@@ -1,13 +1,22 @@
-"""`python collect.py`: scripted tabletop demos as a LeRobot v3.0 dataset, or the VQA corpus.
+"""`python collect.py`: scripted demos as a LeRobot v3.0 dataset, or the VQA corpus, per world.
 
     python collect.py n_episodes=100 out=PATH seed=0 overwrite=false     # kind=demos (default)
     python collect.py kind=vqa n_scenes=2000 out=PATH
+    python collect.py benchmark=metaworld n_episodes=50 out=PATH         # Meta-World's scripted experts
 
-Demos: the scripted expert runs in `TabletopEnv` (split=train) with episode seeds
-``seed * 1_000_003 + attempt``; only successful episodes are written, until `n_episodes`
-are kept (at most `max_tries` attempts). Each kept step pairs the observation with the
-action taken from it. A summary is printed and saved as ``collect_summary.json`` in
-the dataset root. Every check of the config runs before any simulation.
+Tabletop demos (`collect_demos`): the scripted expert runs in `TabletopEnv` (split=train) with
+episode seeds ``seed * 1_000_003 + attempt``; only successful episodes are written, until
+`n_episodes` are kept (at most `max_tries` attempts). Each kept step pairs the observation with the
+action taken from it.
+
+Meta-World demos (`collect_metaworld_demos`): episode i runs task i mod T on training goal ⌊i / T⌋
+(mod 50) with the task's `metaworld.policies` expert; only successful episodes are written. Actions
+and proprio are in the project convention (`sim/metaworld/env.py`), so the same DataModule and
+policy train on them.
+
+A summary is printed and saved as ``collect_summary.json`` in the dataset root. Every check of the
+config runs before any simulation. The worlds live in `sim/`; the writing (LeRobot, VQA corpus) is
+this floor's.
 """
 
 from __future__ import annotations
@@ -18,7 +27,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -237,6 +246,76 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
     return summary
 
 
+def collect_metaworld_demos(n_episodes: int = 50, out: str | Path | None = None, tasks: Sequence[str] | None = None,
+                            seed: int = 0, image_size: int = 64, overwrite: bool = False, max_steps: int = 150,
+                            max_tries: int | None = None, camera: str = "corner2", codec: str = "av1",
+                            crf: int = 20, progress: bool = True) -> dict:
+    """Meta-World demos from its scripted experts (`tasks`: MT10 by default) as a LeRobot v3.0 dataset."""
+    from anchoralign.sim.metaworld.tasks import MT10
+
+    tasks = tuple(MT10 if tasks is None else tasks)
+    n_episodes = _positive_int("n_episodes", n_episodes)
+    max_tries = _positive_int("max_tries", max_tries) if max_tries is not None else 2 * n_episodes + 10
+    if not tasks:
+        raise ValueError("collect_metaworld_demos needs at least one task")
+    if out in (None, ""):
+        from anchoralign.paths import default_data_dir
+
+        out = default_data_dir() / "metaworld"
+    path = check_output_dir(out, overwrite)
+
+    from tqdm.auto import tqdm
+
+    from anchoralign.data.lerobot.layout import IMAGE_PREFIX
+    from anchoralign.data.lerobot.writer import LeRobotWriter
+    from anchoralign.sim.metaworld.env import N_GOALS, MetaWorldEvalConfig, MetaWorldEvalEnv
+    from anchoralign.sim.perturbations.base import EpisodeSpec
+
+    env = MetaWorldEvalEnv(MetaWorldEvalConfig(image_size=image_size, max_steps=max_steps, camera=camera, seed=seed),
+                           tasks=tasks)
+    expert = env.make_expert()
+    cams = {IMAGE_PREFIX + c: (image_size, image_size) for c in ("front", "wrist")}
+    tried = kept = frames = 0
+    per_task: dict[str, list[int]] = {t: [0, 0] for t in tasks}
+    t0 = time.perf_counter()
+    try:
+        with LeRobotWriter(path, cams, fps=80, codec=codec, crf=crf, overwrite=overwrite) as w, \
+                tqdm(total=n_episodes, desc="collect metaworld", unit="ep", disable=not progress) as bar:
+            while kept < n_episodes and tried < max_tries:
+                task = tasks[tried % len(tasks)]
+                goal = (tried // len(tasks)) % N_GOALS
+                tried += 1
+                obs = env.reset_episode(EpisodeSpec(task, "clean", 0, goal, seed))
+                imgs = {"front": [], "wrist": []}
+                states, actions = [], []
+                success = done = False
+                while not done:
+                    a = expert.act_chunk(obs)[0]
+                    for c in imgs:
+                        imgs[c].append(obs.images[c])
+                    states.append(obs.proprio)
+                    actions.append(a)
+                    obs, success, done = env.step(a)
+                per_task[task][0] += 1
+                if success:
+                    w.add_episode(env.instruction, np.stack(states), np.stack(actions),
+                                  {IMAGE_PREFIX + c: np.stack(v) for c, v in imgs.items()})
+                    kept += 1
+                    frames += len(actions)
+                    per_task[task][1] += 1
+                    bar.update(1)
+                bar.set_postfix(tried=tried, success=f"{kept / tried:.0%}")
+            if kept == 0:
+                raise RuntimeError(f"the Meta-World experts failed all {tried} episodes; nothing written to {path}")
+    finally:
+        env.close()
+    summary = {"kind": "metaworld", "out": str(path), "episodes_tried": tried, "episodes_kept": kept,
+               "expert_success_rate": kept / tried, "frames": frames, "wall_time_s": time.perf_counter() - t0,
+               "per_task_success": {t: (k / n if n else None) for t, (n, k) in per_task.items()}}
+    (path / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
+    return summary
+
+
 def collect_vqa_corpus(n_scenes: int, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
                        heldout_fraction: float = 0.1, overwrite: bool = False, progress: bool = True) -> Any:
     """Validate, then hand over to the world's VQA renderer (`anchoralign.data.vqa.collect_vqa`)."""
@@ -277,11 +356,9 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
     if name == "metaworld":
         if kind != "demos":
             raise CollectConfigError("benchmark=metaworld collects action demos only: drop kind=vqa")
-        from anchoralign.sim.metaworld.collect import MT10, collect_metaworld_demos
-
         env = dict(bench.get("env") or {})
         s = collect_metaworld_demos(n_episodes=cfg.get("n_episodes", 50), out=cfg.get("out"),
-                                    tasks=tuple(bench.get("suites") or MT10), camera=env.get("camera", "corner2"),
+                                    tasks=bench.get("suites") or None, camera=env.get("camera", "corner2"),
                                     seed=cfg.get("seed", 0), image_size=cfg.get("image_size", 64),
                                     overwrite=bool(cfg.get("overwrite", False)), max_steps=cfg.get("max_steps", 150),
                                     max_tries=cfg.get("max_tries"), codec=cfg.get("codec", "av1"),
