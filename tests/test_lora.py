@@ -107,3 +107,34 @@ def test_bad_settings():
     apply_lora(m, LoraSettings(enabled=True, r=4, alpha=8))
     with pytest.raises(ValueError, match="already has LoRA"):
         apply_lora(m, LoraSettings(enabled=True, r=4))
+
+
+def test_decoder_scope_adapts_the_decoder_only_and_the_towers_run_once_per_step():
+    """lora.scope=decoder: towers and projector stay pretrained and frozen, so the anchor teacher
+    (teacher_towers) gets the student's own vision tokens and the towers run once per step."""
+    from anchoralign.objectives.anchor import AnchorTeacher
+
+    bb = build_tiny_vlm(seed=0)
+    apply_lora(bb, LoraSettings(enabled=True, r=4, alpha=8, scope="decoder"))
+    adapted = [n for n, m in bb.named_modules() if isinstance(m, BaseTunerLayer)]
+    assert adapted and all(n.startswith("language_model.model.") for n in adapted)
+    assert not any(p.requires_grad for p in bb.vision_backbone.parameters())
+    assert not any(p.requires_grad for p in bb.projector.parameters())
+    all_scope = build_tiny_vlm(seed=0)
+    apply_lora(all_scope, LoraSettings(enabled=True, r=4, alpha=8))
+    assert len(adapted) < sum(isinstance(m, BaseTunerLayer) for m in all_scope.modules())
+    _perturb_adapters(bb)
+    calls = []
+    bb.vision_backbone.register_forward_hook(lambda *a: calls.append(1))
+    imgs, q = torch.rand(2, 2, 3, 64, 64), torch.randn(2, 3, bb.hidden_size)
+    student = bb(imgs, INSTR, q)
+    teacher = AnchorTeacher(bb, "adapters_disabled", "teacher_towers").hidden_states(student, imgs, INSTR)
+    assert len(calls) == 1
+    with bb.adapters_disabled():  # what the teacher computes without the reuse
+        ref = bb(imgs.clone(), INSTR)
+    assert len(calls) == 2
+    for a, b in zip(teacher, ref.hidden_states):
+        torch.testing.assert_close(a, b)
+    assert (student.hidden_states[-1][:, : ref.prefix_len] - ref.hidden_states[-1]).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="lora.scope must be one of"):
+        LoraSettings(scope="towers")

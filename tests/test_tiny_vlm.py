@@ -38,7 +38,7 @@ def test_tiny_sizes(shipped):
 def test_shipped_weights_are_pretrained(shipped, tmp_path):
     """The pretraining record travels with the weights; the shipped model answers the corpus's word facts."""
     from anchoralign.data.vqa import VQACorpus, collect_vqa
-    from anchoralign.evaluation.vqa import images_to_tensor
+    from anchoralign.data.vqa import images_to_tensor
 
     rec = json.loads((tiny_vlm_asset_dir() / "pretrain_metrics.json").read_text())
     assert rec["steps"] > 0 and 0.0 <= rec["accuracy"] <= 1.0 and rec["per_type"]["colour"] > 0.95
@@ -186,3 +186,44 @@ def test_pretraining_stages_schedule_the_lm_after_the_towers():
         VLMPretrainModule(build_tiny_vlm(seed=0), max_steps=20, tower_steps=10)
     with pytest.raises(ValueError, match="must be in"):
         VLMPretrainModule(build_tiny_vlm(seed=0), max_steps=20, tower_steps=20, patch_loss_weight=1.0)
+
+
+def test_frozen_stems_are_computed_once_per_batch_for_student_and_anchor():
+    """Under LoRA the convs are frozen: the anchor teacher's tower pass reuses the student's stem
+    maps of the same images (a third of a 128 px step), and gets the same hidden states as a
+    recomputation; new images, a changed stem weight or trainable stems recompute."""
+    from anchoralign.models.backbones.factory import finish
+    from anchoralign.models.backbones.tiny import build_tiny_vlm
+    from anchoralign.objectives.anchor import AnchorTeacher
+
+    bb = finish(build_tiny_vlm(seed=0, image_size=64, patch_size=16, conv_stem=[8, 16], coord_channels=True),
+                {"enabled": True, "r": 4, "alpha": 8, "dropout": 0.0}, True)
+    stem = bb.vision_backbone.featurizer_stem
+    assert not any(p.requires_grad for p in stem.parameters())  # LoRA leaves convs frozen
+    calls = []
+    stem.register_forward_hook(lambda *a: calls.append(1))
+    x = torch.rand(2, 2, 3, 64, 64)
+    instr = ["pick up the red mug", "pick up the blue cube"]
+    with torch.no_grad():
+        for n, p in bb.named_parameters():
+            if "lora_B" in n:
+                p.normal_(0, 0.5)  # adapters that change the towers' output: student != teacher
+    student = bb(x, instr)
+    teacher = AnchorTeacher(bb, "adapters_disabled", "teacher_towers").hidden_states(student, x, instr)
+    assert len(calls) == 1  # the student ran the stem; the teacher reused its maps
+    fresh = AnchorTeacher(bb, "adapters_disabled", "teacher_towers").hidden_states(student, x.clone(), instr)
+    assert len(calls) == 2  # other storage: recomputed
+    for a, b in zip(teacher, fresh):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert (student.hidden_states[-1][:, :5] - teacher[-1][:, :5]).abs().max() > 1e-3  # adapters do act
+    x.mul_(0.5)  # in place: the version changes
+    bb(x, instr)
+    assert len(calls) == 3
+    with torch.no_grad():
+        next(stem.parameters()).mul_(1.0)  # a load_state_dict-like in-place write
+    bb(x, instr)
+    assert len(calls) == 4
+    for p in stem.parameters():
+        p.requires_grad_(True)
+    bb(x, instr), bb(x, instr)
+    assert len(calls) == 6  # trainable stems never cache

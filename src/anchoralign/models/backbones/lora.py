@@ -1,7 +1,8 @@
 """LoRA on a backbone through peft, injected in place (docs/design.md §6.6).
 
 Adapters go on every `nn.Linear` of the backbone (peft's "all-linear": vision towers, projector and
-LM) except the LM head, which stays frozen for alignment. They are injected into the backbone
+LM; `scope: all`) or of its decoder only (`scope: decoder`: towers and projector stay the pretrained
+ones), except the LM head, which stays frozen for alignment. They are injected into the backbone
 module itself rather than wrapping it in a PeftModel, so the backbone keeps its interface
 (`forward(images, instructions, ...)`) and `adapters_disabled()` turns the same weights into the
 pretrained network: the anchor teacher without a second copy.
@@ -18,6 +19,9 @@ from peft.tuners.tuners_utils import BaseTunerLayer
 from torch import nn
 
 
+LORA_SCOPES = ("all", "decoder")
+
+
 @dataclass
 class LoraSettings:
     enabled: bool = False
@@ -26,6 +30,14 @@ class LoraSettings:
     dropout: float = 0.0
     init: str | bool = "gaussian"  # VLA-Adapter's init_lora_weights; B starts at zero either way
     exclude: Sequence[str] = ("lm_head",)  # module-name suffixes never adapted
+    # all: towers, projector and decoder; decoder: the decoder only (the backbone's `decoder` module).
+    # With frozen towers the anchor's teacher sees exactly the student's vision tokens, and on a CPU the
+    # towers then run once per step instead of forward + backward + a teacher pass.
+    scope: str = "all"
+
+    def __post_init__(self):
+        if self.scope not in LORA_SCOPES:
+            raise ValueError(f"lora.scope must be one of {LORA_SCOPES}, got {self.scope!r}")
 
 
 def lora_target_names(module: nn.Module, exclude: Sequence[str] = ("lm_head",)) -> list[str]:
@@ -48,8 +60,14 @@ def apply_lora(module: nn.Module, settings: LoraSettings) -> nn.Module:
     if has_lora(module):
         raise ValueError("this module already has LoRA adapters; merge_lora() it before applying new ones")
     targets = lora_target_names(module, settings.exclude)
+    if settings.scope == "decoder":
+        decoder = getattr(module, "decoder", None)
+        if not isinstance(decoder, nn.Module):
+            raise ValueError(f"lora.scope=decoder but {type(module).__name__} exposes no `decoder` module; use lora.scope=all")
+        inside = {id(m) for m in decoder.modules()}
+        targets = [n for n in targets if id(module.get_submodule(n)) in inside]
     if not targets:
-        raise ValueError("no nn.Linear layers to adapt in this module")
+        raise ValueError(f"no nn.Linear layers to adapt in this module (lora.scope={settings.scope})")
     cfg = LoraConfig(
         r=settings.r,
         lora_alpha=settings.alpha,

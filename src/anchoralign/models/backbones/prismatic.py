@@ -132,6 +132,7 @@ class PrismaticVisionBackbone(nn.Module):
         # one stem per tower: each tower keeps its own image features, as the two pretrained towers do
         self.featurizer_stem = ConvStem(stem, config.coord_channels) if stem else None
         self.fused_featurizer_stem = ConvStem(stem, config.coord_channels) if stem else None
+        self._stem_cache = FrozenPassCache()
         self.feature_layer = config.vision_feature_layer
         self.feature_norm = config.vision_feature_norm
         self.image_size = config.image_size
@@ -153,15 +154,55 @@ class PrismaticVisionBackbone(nn.Module):
                 antialias=self.resize_mode in ("bilinear", "bicubic"),
             ).clamp(0, 1)
         dtype = self.featurizer.embeddings.patch_embeddings.projection.weight.dtype
-        d_in = ((pixels - self.dino_mean) / self.dino_std).to(dtype)
-        s_in = ((pixels - self.siglip_mean) / self.siglip_std).to(dtype)
         if self.featurizer_stem is not None:
-            d_in, s_in = self.featurizer_stem(d_in), self.fused_featurizer_stem(s_in)
+            d_in, s_in = self._stem_maps(pixels, dtype)
+        else:
+            d_in = ((pixels - self.dino_mean) / self.dino_std).to(dtype)
+            s_in = ((pixels - self.siglip_mean) / self.siglip_std).to(dtype)
         d = self.featurizer(pixel_values=d_in, output_hidden_states=True).hidden_states[self.feature_layer]
         s = self.fused_featurizer(pixel_values=s_in, output_hidden_states=True).hidden_states[self.feature_layer]
         if self.feature_norm:
             d, s = self.featurizer.layernorm(d), self.fused_featurizer.post_layernorm(s)
         return torch.cat([d[:, self.dino_prefix :], s], dim=-1)
+
+    def _stem_maps(self, pixels: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both stems' maps of `pixels`. Under LoRA the convs carry no adapters and stay frozen, so the
+        anchor teacher's tower pass (adapters disabled) would recompute exactly the student's stem maps
+        of the same batch, about a third of a 128 px training step on a CPU: `FrozenPassCache` keeps them."""
+        stems = (self.featurizer_stem, self.fused_featurizer_stem)
+
+        def run():
+            return (self.featurizer_stem(((pixels - self.dino_mean) / self.dino_std).to(dtype)),
+                    self.fused_featurizer_stem(((pixels - self.siglip_mean) / self.siglip_std).to(dtype)))
+
+        return self._stem_cache(pixels, [p for m in stems for p in m.parameters()], run, extra=(dtype, self.training))
+
+
+class FrozenPassCache:
+    """One-entry memo of a frozen module's output on the same input tensor.
+
+    Keyed on the input's storage, version (in-place writes bump it), shape and stride, and on the
+    parameters' versions (a state-dict load writes them in place) plus `extra`. It keeps a reference
+    to the input so its storage cannot be freed and reused by another batch while it is the key.
+    Trainable parameters never cache (their outputs carry a graph and change every step). Not module
+    state: nothing of it is saved or moved with the module.
+    """
+
+    def __init__(self):
+        self._entry = None
+
+    def __call__(self, x: torch.Tensor, params, compute, extra=()):
+        params = list(params)
+        if any(p.requires_grad for p in params):
+            self._entry = None
+            return compute()
+        key = (x.data_ptr(), x._version, tuple(x.shape), x.stride(), x.device, tuple(p._version for p in params), extra)
+        if self._entry is not None and self._entry[0] == key:
+            return self._entry[2]
+        out = compute()
+        out = tuple(o.detach() for o in out) if isinstance(out, tuple) else out.detach()
+        self._entry = (key, x, out)
+        return out
 
 
 class ConvStem(nn.Module):
@@ -233,6 +274,7 @@ class PrismaticBackbone(VLMBackbone):
             raise ValueError(f"projector_merge={config.projector_merge} must be >= 1 and divide the {grid}x{grid} patch grid")
         self.merge = k
         self.projector = FusedGELUMLPProjector(self.vision_backbone.embed_dim * k * k, lcfg.hidden_size)
+        self._patch_cache = FrozenPassCache()
         self.language_model = Qwen2ForCausalLM(lcfg)
         self.hidden_size = lcfg.hidden_size
         self.num_layers = lcfg.num_hidden_layers
@@ -259,10 +301,20 @@ class PrismaticBackbone(VLMBackbone):
 
     # --- inputs ----------------------------------------------------------------------
     def embed_images(self, images: torch.Tensor) -> torch.Tensor:
-        """[B, N_cam, 3, H, W] -> projected patches [B, N_cam * P, d] (camera order kept)."""
-        b, n = images.shape[:2]
-        feats = self.merge_patches(self.vision_backbone(images.flatten(0, 1)))
-        return self.projector(feats).reshape(b, n * feats.shape[1], -1)
+        """[B, N_cam, 3, H, W] -> projected patches [B, N_cam * P, d] (camera order kept).
+
+        With the vision side frozen and without adapters (`lora.scope=decoder`, or the frozen arm),
+        the anchor teacher's pass over the same batch reuses the student's patches: the towers run
+        once per step."""
+        def run():
+            b, n = images.shape[:2]
+            feats = self.merge_patches(self.vision_backbone(images.flatten(0, 1)))
+            return self.projector(feats).reshape(b, n * feats.shape[1], -1)
+
+        vision = (self.vision_backbone, self.projector)
+        if any("lora_" in name for m in vision for name, _ in m.named_parameters()):
+            return run()  # adapters on or off change the output without a parameter write
+        return self._patch_cache(images, [p for m in vision for p in m.parameters()], run, extra=(self.training,))
 
     def merge_patches(self, feats: torch.Tensor) -> torch.Tensor:
         """[M, g*g, D] row-major patches -> [M, (g/k)^2, k*k*D], each k x k block concatenated
