@@ -250,3 +250,33 @@ def test_real_env_crash_is_recorded_and_the_rebuilt_env_renders_right():
         assert np.array_equal(outs[2].frames[0], np.concatenate([first["front"], first["wrist"]], axis=1))
     finally:
         fresh.close()
+
+
+def test_progress_flags_become_rates_per_cell_and_a_table():
+    flags = [dict(reached=True, lifted=True, min_target_dist=0.01), dict(reached=True, lifted=False, min_target_dist=0.03),
+             dict(reached=False, lifted=False, min_target_dist=0.20), dict(reached=False, lifted=False, min_target_dist=0.10)]
+    recs = [EpisodeRecord("s", "clean", 0, i, i, i == 0, 5, progress=f) for i, f in enumerate(flags)]
+    recs += [EpisodeRecord("s", "camera", 1, 0, 0, False, 5, progress=dict(reached=True, lifted=False, min_target_dist=0.02))]
+    cells = build_cells(recs, order=[("s", "clean", 0), ("s", "camera", 1)])
+    assert cells[0].progress == pytest.approx({"reached": 0.5, "lifted": 0.25, "min_target_dist": 0.085})
+    assert cells[1].progress == pytest.approx({"lifted": 0.0, "min_target_dist": 0.02, "reached": 1.0})
+    s = summarize(cells)
+    assert s["progress"]["reached"] == pytest.approx(3 / 5) and s["progress"]["lifted"] == pytest.approx(1 / 5)
+    md = Results("b", "c", 4, cells, s).to_markdown()
+    assert "| suite | axis | level | lifted | min_target_dist | reached |" in md and "| s | clean | 0 | 0.250 | 0.085 | 0.500 |" in md
+    assert Results.from_dict(Results("b", "c", 4, cells, s).to_dict()).cells[0].progress == cells[0].progress
+
+
+@pytest.mark.mujoco
+def test_tabletop_progress_tells_a_standing_arm_from_the_expert():
+    """The expert reaches, touches and lifts its target and touches nothing else; an arm that
+    never moves reaches nothing."""
+    bench = load_benchmark("tabletop", episodes=1)
+    bench.env = {**bench.env, "max_steps": 150}
+    specs = episode_specs(bench, videos_per_cell=0)
+    still = run_specs(bench, lambda env: ConstPolicy(0.0, 8), specs, RolloutConfig(max_steps=10), workers=1, progress=False)
+    expert = run_specs(bench, _expert_factory, specs, RolloutConfig(), workers=1, progress=False)
+    e, z = expert[0].record, still[0].record
+    assert e.success and e.progress["reached"] and e.progress["touched"] and e.progress["lifted"]
+    assert not e.progress["wrong_object"] and e.progress["min_target_dist"] < 0.04
+    assert not z.success and not z.progress["reached"] and not z.progress["lifted"] and z.progress["min_target_dist"] > 0.05

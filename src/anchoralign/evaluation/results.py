@@ -35,6 +35,9 @@ class EpisodeRecord:
     params: dict[str, Any] = field(default_factory=dict)
     alignment: float | None = None  # fraction of queried steps whose diagnostic word matched the action
     wall_s: float = 0.0
+    # the env's `progress` at the episode's end, where it has one (tabletop: reached / touched /
+    # lifted / wrong_object flags and min_target_dist): how far a failing episode got
+    progress: dict[str, Any] = field(default_factory=dict)
 
     @property
     def key(self) -> tuple[str, str, int]:
@@ -52,6 +55,19 @@ class Cell:
     successes: int = 0
     errors: int = 0
     mean_steps: float = 0.0
+    progress: dict[str, float] = field(default_factory=dict)  # per progress key: rate (flags) or mean (numbers)
+
+
+def progress_rates(records: Sequence[EpisodeRecord]) -> dict[str, float]:
+    """Per progress key over the episodes that report it: the fraction where a flag is true, the
+    mean of a number."""
+    keys = sorted({k for r in records for k in r.progress})
+    out = {}
+    for k in keys:
+        vals = [r.progress[k] for r in records if k in r.progress and r.progress[k] is not None]
+        if vals:
+            out[k] = float(sum(float(v) for v in vals) / len(vals))
+    return out
 
 
 @dataclass
@@ -127,6 +143,13 @@ class Results:
                 f"| {c.suite} | {c.axis} | {c.level} | {c.success_rate:.3f} | {c.episodes} | {al} "
                 f"| {c.mean_steps:.1f} | {c.errors} |"
             )
+        keys = sorted({k for c in self.cells for k in c.progress})
+        if keys:
+            lines += ["", "## How far episodes got (fraction of episodes; distances in m)", "",
+                      "| suite | axis | level | " + " | ".join(keys) + " |",
+                      "|---|---|---:|" + "---:|" * len(keys)]
+            for c in self.cells:
+                lines.append(f"| {c.suite} | {c.axis} | {c.level} | " + " | ".join(_fmt(c.progress.get(k)) for k in keys) + " |")
         per_axis = s.get("per_axis", {})
         if per_axis:
             lines += ["", "## Per axis (pooled over suites and levels)", "",
@@ -200,6 +223,7 @@ def build_cells(records: Sequence[EpisodeRecord], order: Sequence[tuple[str, str
                 successes=succ,
                 errors=sum(r.error is not None for r in rs),
                 mean_steps=sum(r.steps for r in rs) / n if n else 0.0,
+                progress=progress_rates(rs),
             )
         )
     return cells
@@ -218,6 +242,10 @@ def summarize(cells: Sequence[Cell]) -> dict[str, Any]:
         "mean_over_cells": _mean([c.success_rate for c in cells if c.episodes]),
         "pooled": total_succ / total_eps if total_eps else None,
     }
+    keys = sorted({k for c in cells for k in c.progress})
+    if keys:  # episode-weighted over the cells that report each key
+        s["progress"] = {k: sum(c.progress[k] * c.episodes for c in cells if k in c.progress)
+                         / max(1, sum(c.episodes for c in cells if k in c.progress)) for k in keys}
     if clean:
         ce = sum(c.episodes for c in clean)
         s["clean"] = sum(c.successes for c in clean) / ce if ce else None

@@ -22,6 +22,11 @@ BACKGROUND_GEOMS = (
     "wall_leftcorner_visual", "wall_rightcorner_visual", "wall_front_visual",
 )
 WORKSPACE_PIVOT = (0.0, 0.0, 0.7)  # like LIBERO's: workspace centre, 10 cm below the table top
+# Progress stages of a pick-and-place episode (`TabletopEvalEnv.progress`): where a failing policy
+# stops says which part holds it back (never near the target: perception; near it but no lift: control).
+REACH_RADIUS = 0.04  # m: gripper centre within 4 cm of the target's centre
+LIFT_HEIGHT = 0.03  # m: the target rose 3 cm above where it stood
+STAGES = ("reached", "touched", "lifted", "wrong_object")
 
 
 @dataclass
@@ -130,7 +135,31 @@ class TabletopEvalEnv:
             obs.images = env.render()  # the reset frame predates the edit
         self.scene, self.clean_scene = scene, clean
         self._t = 0
+        self._stages = dict.fromkeys(STAGES, False)
+        self._min_dist = float("inf")
+        self._target_z0 = float(env.object_pos(scene.target)[2])
+        self._track_stages()
         return self._post(obs)
+
+    def _track_stages(self) -> None:
+        env, s, st = self.base_env, self.scene, self._stages
+        p = env.object_pos(s.target)
+        d = float(np.linalg.norm(env.eef_pos - p))
+        self._min_dist = min(self._min_dist, d)
+        st["reached"] |= d < REACH_RADIUS
+        st["lifted"] |= bool(p[2] > self._target_z0 + LIFT_HEIGHT)
+        if not st["touched"]:
+            st["touched"] = env.gripper_touching(s.target)
+        if not st["wrong_object"]:
+            st["wrong_object"] = any(env.gripper_touching(i) for i in range(len(s.objects)) if i != s.target)
+
+    @property
+    def progress(self) -> dict[str, Any]:
+        """This episode so far: which stages it reached (booleans, see STAGES) and the gripper's
+        closest approach to the target (m)."""
+        if self.scene is None:
+            return {}
+        return {**self._stages, "min_target_dist": round(self._min_dist, 4)}
 
     def _post(self, obs):
         p = self._active
@@ -141,6 +170,7 @@ class TabletopEvalEnv:
     def step(self, action) -> tuple[Any, bool, bool]:
         obs, success, done, _ = self.base_env.step(action)
         self._t += 1
+        self._track_stages()
         return self._post(obs), bool(success), bool(done)
 
     def make_expert(self):
