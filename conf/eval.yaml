@@ -5,22 +5,16 @@
 #              libero | libero_pro | libero_plus | calvin | vqa
 defaults:
   - benchmark: tabletop
+  - rollout@_here_: default   # conf/rollout/: episodes, workers, replan_every, max_steps, videos_per_cell, seed, progress
   - _self_
 
 ckpt: ???
 policy: null            # ws://HOST:PORT: a policy served by serve.py (replaces ckpt; any benchmark), or a path as ckpt
 api_key: null           # for a server started with api_key=...
-episodes: null          # episodes per cell; null = the benchmark's episodes_per_cell
-workers: 1              # rollout processes (each builds its env and policy once)
-replan_every: null      # null = execute each predicted chunk open-loop; k = re-query every k steps
-max_steps: null         # null = the benchmark env's horizon
-videos_per_cell: 2      # the first N episodes of every cell are saved as mp4 and to TensorBoard
-seed: null              # null = the benchmark's seed (scenes are paired across cells)
 alignment: true         # ask the policy's language head the diagnostic question per chunk (if it has one)
 start_method: spawn     # spawn | forkserver (workers > 1)
 device: cpu
 tensorboard: true
-progress: true
 
 hydra:
   run:

@@ -10,6 +10,9 @@ defaults:
   - action_head: bridge_attention
   - objective: anchor_align
   - ablation: none
+  - policy: vla_adapter       # conf/policy/: the VLAPolicy around the backbone
+  - optim: adamw              # conf/optim/: optimiser and lr schedule
+  - rollout@eval: default     # conf/rollout/: how the evaluation after training rolls out (eval.episodes=N ...)
   - trainer: default
   - callbacks: default
   - logger: tensorboard
@@ -27,27 +30,5 @@ eval_at_end: true         # roll out on eval.benchmark after training; false ski
 num_threads: 1            # torch intra-op threads: 1 (2 threads on 2 shared cores spin at barriers: 1.3 s vs 9-17 s per step measured)
 tags: [anchor_align]
 
-policy:                   # anchoralign.models.policy.VLAPolicy
-  num_action_queries: 16  # appended learned queries (VLA-Adapter: 64 on Qwen2.5-0.5B)
-  finetune: lora          # lora | full | frozen (must agree with backbone.lora.enabled)
-  raw_features: vision    # raw VLM states the Bridge Attention reads: vision | vision_text
-  use_proprio: true
-
-optim:                    # AdamW as VLA-Adapter (lr 2e-4, wd 0.01, constant)
-  lr: 2.0e-4
-  weight_decay: 0.01
-  betas: [0.9, 0.999]
-  warmup_steps: 0
-  schedule: constant      # constant | cosine
-  min_lr_ratio: 0.1
-  head_lr_scale: 1.0      # lr multiplier for the new modules (action head, queries, proprio projector, W_proj)
-
-eval:
+eval:                     # the evaluation after training (eval_at_end); its rollout settings come from conf/rollout/
   benchmark: tabletop     # conf/benchmark/<name>.yaml
-  episodes: null          # per cell; null = the benchmark's default
-  workers: 2
-  replan_every: null      # null: execute the K-action chunk open-loop; k: replan every k steps
-  videos_per_cell: 2
-  max_steps: null         # per episode; null = the benchmark's horizon
-  seed: null
-  progress: true
