@@ -83,7 +83,7 @@ def to_label_images(ds, grid: int = GRID) -> None:
 def run_arm(arm: str, train, held, steps: int, lr: float, scenes_per_batch: int, eval_every: int, eval_items: int,
             final_items: int | None, seed: int = 0) -> dict:
     from anchoralign.data.vqa_patches import PATCH_COLOURS, PATCH_KINDS
-    from anchoralign.evaluation.vqa import score_examples
+    from anchoralign.data.vqa_scoring import score_examples
     from anchoralign.models.backbones.tiny import build_tiny_vlm
     from anchoralign.training.pretrain_vlm import VLMPretrainModule
 

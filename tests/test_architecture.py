@@ -26,13 +26,6 @@ BASE = -1  # anchoralign/__init__.py, anchoralign/paths.py
 # above each group names the fix. An entry that no longer matches fails the test, so the list only
 # shrinks.
 ALLOWED: dict[tuple[str, str], str] = {
-    # training/pretrain_vlm.py reads the VQA corpus and scores it through evaluation/vqa.py. Fix: the VQA data/scoring core (VQAExample, open_corpus, images_to_tensor, score_examples,
-    # vqa_results) to one VQA home at the data/models floor, which evaluation/vqa.py then imports.
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.VQAExample"): "pretraining scores VQA through evaluation",
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.images_to_tensor"): "pretraining scores VQA through evaluation",
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.open_corpus"): "pretraining scores VQA through evaluation",
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.score_examples"): "pretraining scores VQA through evaluation",
-    ("anchoralign.training.pretrain_vlm", "anchoralign.evaluation.vqa.vqa_results"): "pretraining scores VQA through evaluation",
     # The training entry point evaluates the finished policy in the same job (train.py's eval block).
     # Fix: the train-then-evaluate sequence to the entry point's floor (an `eval` group run after fit).
     ("anchoralign.training.train_policy", "anchoralign.evaluation.runner.evaluate"): "train.py evaluates at the end",

@@ -7,9 +7,9 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from anchoralign.evaluation.vqa import (
-    VQAExample, evaluate_backbone, images_to_tensor, normalise_answer, run_vqa_benchmark, score_examples, score_vqa,
-)
+from anchoralign.data.vqa import images_to_tensor
+from anchoralign.data.vqa_scoring import VQAExample, normalise_answer, score_examples, score_vqa
+from anchoralign.evaluation.vqa import evaluate_backbone, run_vqa_benchmark
 
 
 class LookupBackbone(torch.nn.Module):

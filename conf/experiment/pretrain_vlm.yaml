@@ -58,3 +58,6 @@ pretrain:
   progress: true
   install: false
   init_from: null                # a backbone folder to continue from (null = random init)
+  results:                      # writes the final held-out score as <run>/eval/vqa/results.{json,md} (null: metrics.json only)
+    _target_: anchoralign.evaluation.vqa.save_vqa_results
+    _partial_: true

@@ -8,7 +8,7 @@ training entry point can write it into ``metrics.json`` (``callback.metrics()``)
 history is part of the callback's checkpoint state, so a resumed run keeps its curve.
 
 The scorer is any ``callable(backbone) -> accuracy`` (a float, a dict with ``accuracy``, or an
-object with ``.accuracy``); by default ``anchoralign.evaluation.vqa.score_vqa`` (what
+object with ``.accuracy``); by default ``anchoralign.data.vqa_scoring.score_vqa`` (what
 ``eval.py benchmark=vqa`` reports) with ``scorer_kwargs``: ``corpus`` (default ``data/vqa``),
 ``split`` (``heldout``), ``max_items`` (a question limit keeps each scoring short), ``batch_size``.
 
@@ -19,7 +19,6 @@ or a node in ``conf/callbacks/*.yaml``; ``train.py`` puts ``callback.metrics()``
 
 from __future__ import annotations
 
-import importlib
 import logging
 from typing import Any, Callable
 
@@ -64,16 +63,16 @@ def default_scorer(corpus: Any = "data/vqa", split: str = "heldout", generate_sc
     run does this, so that `make train` on a fresh machine needs no separate VQA collection)."""
     from pathlib import Path
 
-    mod = importlib.import_module("anchoralign.evaluation.vqa")
-    if isinstance(corpus, (str, Path)) and int(generate_scenes) > 0 and not Path(corpus).exists():
-        from anchoralign.data.vqa import collect_vqa
+    from anchoralign.data.vqa import collect_vqa, open_corpus
+    from anchoralign.data.vqa_scoring import score_vqa
 
+    if isinstance(corpus, (str, Path)) and int(generate_scenes) > 0 and not Path(corpus).exists():
         log.info("VQA corpus %s is missing: rendering %d scenes for the retention curve", corpus, int(generate_scenes))
         collect_vqa(n_scenes=int(generate_scenes), out=corpus, image_size=int(generate_image_size),
                     seed=int(generate_seed), progress=False)
-    data = mod.open_corpus(corpus, split)
+    data = open_corpus(corpus, split)
     kwargs.setdefault("progress", False)
-    return lambda backbone: mod.score_vqa(backbone, data, split=split, **kwargs)
+    return lambda backbone: score_vqa(backbone, data, split=split, **kwargs)
 
 
 class VQARetention(pl.Callback):
@@ -177,9 +176,11 @@ def run(out_dir, ckpt, device: str = "cpu", corpus: str = "data/vqa", split: str
     from anchoralign.analysis.loading import load_model, model_specs
     from anchoralign.analysis.report import AnalysisResult, fmt, markdown_table
 
-    mod = importlib.import_module("anchoralign.evaluation.vqa")
-    data = mod.open_corpus(corpus, split)
-    score = lambda bb: _accuracy_of(mod.score_vqa(bb.eval(), data, split=split, batch_size=batch_size,  # noqa: E731
+    from anchoralign.data.vqa import open_corpus
+    from anchoralign.data.vqa_scoring import score_vqa
+
+    data = open_corpus(corpus, split)
+    score = lambda bb: _accuracy_of(score_vqa(bb.eval(), data, split=split, batch_size=batch_size,  # noqa: E731
                                                   max_items=max_items, progress=False))
     curves: dict[str, list[dict]] = {}
     pretrained_acc = None

@@ -1,5 +1,17 @@
 """The VQA/caption corpus of the embedded world: file format, writer, reader.
 
+VQA in this package, one home per piece (lowest floor first):
+  sim/tabletop/vqa.py          the questions: templates, answers, captions, scene sampling (`scene_questions`)
+  data/vqa.py                  the corpus: this file (format, `collect_vqa`, `VQACorpus`, `open_corpus`,
+                               `images_to_tensor`); `python collect.py kind=vqa` writes one
+  data/vqa_scoring.py          scoring answers: `VQAExample`, `VQAScore`, `score_examples`, `score_vqa`
+  data/vqa_patches.py          the dense per-patch / per-object vision targets of a scene (pretraining)
+  data/vqa_cotrain.py          VQA batches for co-training a policy (this corpus or LLaVA-style JSON);
+                               training/cotrain.py builds them from the config
+  training/pretrain_vlm.py     pretraining the tiny VLM on the corpus (`+experiment=pretrain_vlm`)
+  evaluation/vqa.py            `eval.py benchmark=vqa`: a score as the project's results files
+  analysis/vqa_retention.py    VQA accuracy along finetuning (callback and after-the-fact curve)
+
 On disk (a folder):
   meta.json       {"format": "anchoralign-vqa", "version": 3, "image_size", "cameras", "seed",
                    "heldout_fraction", "n_scenes", "n_items", "splits": {split: {"scenes", "items"}},
@@ -27,12 +39,15 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Mapping
 
 import numpy as np
+import torch
+
+from anchoralign.data.schema import CAMERAS  # the corpus stores the project's cameras, in its order
 
 FORMAT = "anchoralign-vqa"
 VERSION = 3  # 2: per-pixel instance labels (front_seg, wrist_seg); 3: the gripper's position per scene
-CAMERAS = ("front", "wrist")
 SEG_COLUMNS = tuple(f"{c}_seg" for c in CAMERAS)
 SPLITS = ("train", "heldout")
 META_FILE, SCENES_FILE, QA_FILE = "meta.json", "scenes.parquet", "qa.parquet"
@@ -278,3 +293,40 @@ class VQACorpus:
 
     def texts(self) -> list[str]:
         return self._qa["question"] + self._qa["answer"]
+
+
+def item_field(item: Any, name: str):
+    """A field of a corpus item: a VQAItem, any object with that attribute, or a mapping."""
+    if isinstance(item, Mapping):
+        return item[name]
+    return getattr(item, name)
+
+
+def images_to_tensor(images: Any, as_float: bool = True) -> torch.Tensor:
+    """Corpus images (per camera, uint8 HWC; a dict keyed by camera, a sequence, or an array
+    [N, H, W, 3]) -> [N, 3, H, W] (float in [0, 1], or uint8 with as_float=False), cameras in the
+    project order."""
+    if isinstance(images, Mapping):
+        missing = [c for c in CAMERAS if c not in images]
+        if missing:
+            raise ValueError(f"VQA item images lack camera(s) {missing}; has {sorted(images)}")
+        images = [images[c] for c in CAMERAS]
+    arr = np.stack([np.asarray(i) for i in images]) if not isinstance(images, (np.ndarray, torch.Tensor)) else images
+    t = torch.as_tensor(np.asarray(arr))
+    if t.dim() != 4:
+        raise ValueError(f"VQA item images must be [N_cam, H, W, 3]; got shape {tuple(t.shape)}")
+    if t.shape[-1] == 3:
+        t = t.permute(0, 3, 1, 2)
+    if not as_float:
+        return t.contiguous() if t.dtype == torch.uint8 else (t.float().clamp(0, 1) * 255).round().to(torch.uint8)
+    return t.float().div(255.0) if t.dtype == torch.uint8 else t.float()
+
+
+def open_corpus(corpus: Any, split: str):
+    """A corpus object, or a path opened with `anchoralign.data.vqa.VQACorpus(path, split)`."""
+    if isinstance(corpus, (str, Path)):
+        path = Path(corpus)
+        if not path.exists():
+            raise FileNotFoundError(f"VQA corpus {path} does not exist; build it with `python collect.py kind=vqa out={path}`")
+        return VQACorpus(path, split)
+    return corpus

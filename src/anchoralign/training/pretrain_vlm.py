@@ -14,7 +14,9 @@ groups, so it checkpoints to `<run>/checkpoints/last.ckpt` and an interrupted ru
    terms kept at `pretrain.patch_loss_weight`, the LM warming up from zero and the vision side at
    `vision_lr_scale` x lr.
 
-It logs to TensorBoard in `<run>/tb`, scores the held-out split, and writes a self-contained backbone
+It logs to TensorBoard in `<run>/tb`, scores the held-out split (`data/vqa_scoring.py`; the score goes
+into `metrics.json`, and through `pretrain.results`, a writer the config names, into
+`<run>/eval/vqa/results.{json,md}` in `eval.py benchmark=vqa`'s format), and writes a self-contained backbone
 folder `<run>/export/backbone` (config.json, model.safetensors, tokenizer/) that `load_tiny_vlm(path)`
 reads. With `pretrain.install: true` the folder is also copied to `src/anchoralign/assets/tiny_vlm/`
 (what `backbone=tiny_vlm` loads).
@@ -39,7 +41,8 @@ from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from anchoralign.data.schema import CAMERAS
-from anchoralign.evaluation.vqa import VQAExample, images_to_tensor, open_corpus, score_examples
+from anchoralign.data.vqa import images_to_tensor, open_corpus
+from anchoralign.data.vqa_scoring import VQAExample, score_examples
 from anchoralign.paths import resolve_path, run_dir
 from anchoralign.training.resume import resolve_ckpt_path
 from anchoralign.training.train_policy import instantiate_named
@@ -294,7 +297,6 @@ def run_pretrain(cfg) -> dict:
     """Pretrain the tiny VLM; returns {"backbone_dir", "accuracy", "per_type", "wall_time_s", ...}."""
     from lightning.pytorch.loggers import TensorBoardLogger
 
-    from anchoralign.evaluation.vqa import vqa_results
     from anchoralign.models.backbones.tiny import build_tiny_vlm, tiny_vlm_asset_dir
 
     pc = cfg.pretrain
@@ -352,13 +354,14 @@ def run_pretrain(cfg) -> dict:
     backbone.save_pretrained(out_dir)
     score = score_examples(backbone, val.examples(pc.get("max_eval_questions")), split=pc.eval_split,
                            batch_size=int(pc.get("eval_batch_size", 128)), progress=bool(pc.get("progress", True)))
-    res = vqa_results(score, checkpoint=str(out_dir), wall_s=time.perf_counter() - t0 - train_s)
-    res.save(run / "eval" / "vqa")
+    if pc.get("results"):  # the config's writer of <run>/eval/vqa (conf/experiment/pretrain_vlm.yaml: eval.py's format)
+        instantiate(pc.results)(score, run / "eval" / "vqa", checkpoint=str(out_dir),
+                                wall_s=time.perf_counter() - t0 - train_s)
     print(score.table())
     metrics = {"task": "pretrain_vlm", "backbone_dir": str(out_dir), "init_from": pc.get("init_from"), "accuracy": score.accuracy,
                "per_type": {t: a for t, (a, _) in score.per_type.items()}, "eval_questions": score.n,
                "per_group": {g: a for g, (a, _) in score.per_group.items()},
-               "accuracy_without_caption": res.summary["accuracy_without_caption"],
+               "accuracy_without_caption": score.accuracy_without("caption"),
                "train_questions": train.num_questions, "train_scenes": len(train), "steps": int(trainer.global_step),
                "tower_steps": module.tower_steps, "wall_time_s": time.perf_counter() - t0,
                "train_time_s": train_s, "threads": torch.get_num_threads()}
