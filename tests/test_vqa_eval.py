@@ -124,3 +124,22 @@ def test_heldout_attribute_groups():
     summary = vqa_results(s, checkpoint="stub").summary
     assert summary["per_group"]["heldout_colour"] == {"accuracy": 0.5, "questions": 2}
     assert summary["accuracy"] == pytest.approx(0.75)
+
+
+def test_pretraining_writes_its_score_through_the_configured_writer(conf_dir, tmp_path):
+    """`+experiment=pretrain_vlm` names evaluation's writer (pretraining imports nothing above training):
+    the final score lands in <run>/eval/vqa as eval.py benchmark=vqa writes it, and metrics.json's
+    caption-free accuracy is the score's own."""
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["+experiment=pretrain_vlm"])
+    ex = [_ex("what colour is the ball ?", "pink", "colour"), _ex("describe the scene .", "a red mug .", "caption")]
+    s = score_examples(LookupBackbone({"what colour is the ball ?": "pink"}), ex, progress=False)
+    instantiate(cfg.pretrain.results)(s, tmp_path / "eval" / "vqa", checkpoint="run/export/backbone", wall_s=1.0)
+    d = json.loads((tmp_path / "eval" / "vqa" / "results.json").read_text())
+    assert d["benchmark"] == "vqa" and d["checkpoint"] == "run/export/backbone"
+    assert d["summary"]["accuracy"] == pytest.approx(0.5)
+    assert d["summary"]["accuracy_without_caption"] == s.accuracy_without("caption") == pytest.approx(1.0)
+    assert (tmp_path / "eval" / "vqa" / "results.md").read_text().startswith("# vqa")
