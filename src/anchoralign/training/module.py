@@ -98,6 +98,24 @@ class OptimConfig:
         self.betas = tuple(float(b) for b in self.betas)
 
 
+def lr_schedule(optimizer: torch.optim.Optimizer, o: OptimConfig, max_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+    """transformers' warmup + constant / cosine-to-`min_lr_ratio` schedules, stepped once per optimizer step.
+
+    Warmup ramps linearly from 0 (step 0) to the full lr at `warmup_steps` (transformers' convention;
+    the hand-written ramp this replaced was one step ahead: (step + 1) / warmup). After warmup the
+    numbers are the old ones: constant 1, or min_lr_ratio + (1 - min_lr_ratio) * (1 + cos(pi p)) / 2 with
+    p = (step - warmup) / (max_steps - warmup). A cosine needs a horizon past the warmup (the Trainer's
+    max_steps); without one it stays constant after warmup, as before.
+    """
+    from transformers import get_scheduler
+
+    warm = max(0, int(o.warmup_steps))
+    if o.schedule == "cosine" and max_steps > warm:
+        return get_scheduler("cosine_with_min_lr", optimizer, num_warmup_steps=warm, num_training_steps=max_steps,
+                             scheduler_specific_kwargs={"min_lr_rate": float(o.min_lr_ratio)})
+    return get_scheduler("constant_with_warmup", optimizer, num_warmup_steps=warm)
+
+
 @dataclass
 class CotrainVQA:
     """The VQA side of co-training: where items come from and how many join each robot batch."""
@@ -231,17 +249,7 @@ class AnchorAlignModule(pl.LightningModule):
                   {"params": [p for p in params if id(p) not in bb], "lr": o.lr * o.head_lr_scale}]
         opt = torch.optim.AdamW([g for g in groups if g["params"]], lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
         max_steps = int(getattr(self.trainer, "max_steps", -1) or -1) if self._trainer is not None else -1
-        warm = max(0, int(o.warmup_steps))
-
-        def factor(step: int) -> float:
-            if warm and step < warm:
-                return (step + 1) / warm
-            if o.schedule == "cosine" and max_steps > warm:
-                p = min(1.0, (step - warm) / max(1, max_steps - warm))
-                return o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p))
-            return 1.0
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        sched = lr_schedule(opt, o, max_steps)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # ------------------------------------------------------------------ checkpoint payload
