@@ -12,6 +12,15 @@ class ThroughputMonitor(pl.Callback):
     """Logs `train/samples_per_s` over the last `window` steps, wall clock between step ends
     (so data loading counts), and `train/lr`."""
 
+    # Not Lightning's `lightning.pytorch.callbacks.ThroughputMonitor(batch_size_fn=len)` (same name, another
+    # contract): it measures the same windowed rate, but writes it as `train/samples_per_sec` (plus
+    # batches_per_sec and device/ copies) straight to the loggers on log_every_n_steps steps, never
+    # through `LightningModule.log`; so the rate would reach neither the progress bar nor
+    # `trainer.callback_metrics`, which become metrics.json's `final`; and it logs no lr
+    # (LearningRateMonitor's `lr-AdamW` would not reach `final` either). Keeping these ~20 lines keeps
+    # `train/samples_per_s` and `train/lr` on the progress bar, in TensorBoard and in metrics.json, under
+    # the names tests/test_train.py checks.
+
     def __init__(self, window: int = 10):
         self.window = max(1, int(window))
         self._ends: deque[tuple[float, int]] = deque(maxlen=self.window + 1)
