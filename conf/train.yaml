@@ -26,9 +26,14 @@ task: policy              # policy | pretrain_vlm (+experiment=pretrain_vlm)
 seed: 0
 ckpt_path: null           # a .ckpt to resume from, or `last`
 auto_resume: true         # resume <run dir>/checkpoints/last.ckpt when it exists (requeued jobs)
-eval_at_end: true         # roll out on eval.benchmark after training; false skips it
+eval_at_end: true         # roll out on eval.benchmark after training (skipped when the data names none); false skips it
 num_threads: 1            # torch intra-op threads: 1 (2 threads on 2 shared cores spin at barriers: 1.3 s vs 9-17 s per step measured)
 tags: [anchor_align]
 
-eval:                     # the evaluation after training (eval_at_end); its rollout settings come from conf/rollout/
-  benchmark: tabletop     # conf/benchmark/<name>.yaml
+# LoRA adapters exist exactly in the arm that trains them: every conf/backbone/*.yaml reads
+# lora.enabled from this table by policy.finetune (conf/policy/), so the two cannot disagree.
+lora_for_finetune: {lora: true, full: false, frozen: false}
+
+eval:                     # the evaluation after training (eval_at_end); rollout settings: conf/rollout/
+  _target_: anchoralign.evaluation.after_training.EvaluateAfterTraining
+  benchmark: ${oc.select:data.benchmark,null}  # conf/benchmark/<name>.yaml; the data's own world (null: none, no evaluation)

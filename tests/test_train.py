@@ -122,7 +122,7 @@ def test_vqa_retention_curve_lands_in_metrics_json(dataset, tmp_path):
     ("data.chunk_size=4", "chunk size mismatch: action_head.chunk_size=8 but data.chunk_size=4"),
     ("action_head._target_=foo.Bar", "unknown action head 'foo.Bar'"),
     ("ablation.name=swap", "unknown ablation 'swap'"),
-    ("policy.finetune=full", "backbone.lora.enabled=false"),
+    ("backbone.lora.enabled=false", "policy.finetune=lora but backbone.lora.enabled=false"),
     ("trainer.max_steps=0", "max_steps must be >= 1"),
     ("objective.label_space=foo", "label_space must be one of"),
 ])

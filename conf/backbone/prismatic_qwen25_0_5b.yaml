@@ -9,7 +9,7 @@ num_cameras: 2
 dtype: bfloat16
 freeze_lm_head: true
 lora:                   # paper: r=64, alpha=128, all linear layers
-  enabled: true
+  enabled: ${lora_for_finetune.${policy.finetune}}  # follows policy.finetune (train.yaml)
   r: 64
   alpha: 128
   dropout: 0.0

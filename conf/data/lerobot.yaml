@@ -1,10 +1,12 @@
 # Any LeRobot v3.0 (or v2.1) dataset on disk, read with pyarrow + PyAV.
 #   python train.py data=lerobot data.root=PATH
+#   python train.py data=lerobot_libero data.root=PATH   # LIBERO's feature names and gripper (conf/data/lerobot_libero.yaml)
 # Standard feature names by default; map yours with data.source.cameras.front=<key> etc.
 # Non-7-D actions need data.source.action_indices=[...] (7 indices into the dataset's action);
 # gripper encodings other than ours (1 = closed, 0 = open) need data.source.gripper_convention
 # ("1_-1": LIBERO raw, +1 closes; "-1_1"; "0_1").
 _target_: anchoralign.data.datamodule.AnchorAlignDataModule
+benchmark: null            # no known world recorded it: no evaluation after training (set eval.benchmark=NAME to evaluate)
 root: ???
 source:
   _target_: anchoralign.data.lerobot.reader.LeRobotSource

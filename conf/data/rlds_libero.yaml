@@ -7,6 +7,7 @@
 # LIBERO evaluation rotates sim frames to match). For long runs, convert once and use data=lerobot:
 #   python -m anchoralign.data.rlds.convert src=PATH out=PATH image_size=128
 _target_: anchoralign.data.datamodule.AnchorAlignDataModule
+benchmark: libero          # evaluated in LIBERO after training (needs the libero package; eval_at_end=false without it)
 root: ???
 source:
   _target_: anchoralign.data.rlds.reader.RLDSEpisodeSource
@@ -29,7 +30,7 @@ source:
   cache_episodes: 8        # parsed episodes kept per worker
   cache_dir: null          # null: $ANCHORALIGN_CACHE_DIR or ~/.cache/anchoralign
   verify_crc: true
-chunk_size: 8
+chunk_size: ${oc.select:action_head.chunk_size,8}  # K: follows the action head
 batch_size: 32
 num_workers: 2
 val_num_workers: 1

@@ -2,6 +2,7 @@
 # (`python collect.py` with `collect:` below) when no dataset is there yet.
 #   python train.py data=tabletop [data.root=PATH]
 _target_: anchoralign.data.datamodule.AnchorAlignDataModule
+benchmark: tabletop       # the world this data comes from: train.py evaluates there after training (eval.benchmark)
 root: ${oc.select:paths.data_dir,data}/tabletop   # <launch dir>/data/tabletop (git-ignored)
 source:
   _target_: anchoralign.data.lerobot.reader.LeRobotSource

@@ -2,9 +2,6 @@
 # VLA-Adapter [Frozen]: the VLM is frozen, only the action head (+ queries' proprio path) trains.
 defaults:
   - override /objective: bc
-backbone:
-  lora:
-    enabled: false
 policy:
-  finetune: frozen
+  finetune: frozen       # no LoRA adapters either (backbone.lora.enabled follows policy.finetune)
 tags: [frozen_backbone]

@@ -87,6 +87,9 @@ class AnchorAlignDataModule(pl.LightningDataModule):
             (e.g. a pretrained policy's, to finetune in its normalised space).
         collect: kwargs of `anchoralign.data.collect.collect_demos`; when given and ``root``
             holds no dataset, `prepare_data()` collects it there (the embedded default).
+        benchmark: the benchmark whose world recorded this data (``conf/benchmark/<name>``), where
+            ``train.py`` evaluates after training (train.yaml's ``eval.benchmark`` follows it);
+            ``None``: no world this package can roll out in. Reading the data does not use it.
         persistent_workers, prefetch_factor, drop_last: DataLoader knobs.
     """
 
@@ -104,6 +107,7 @@ class AnchorAlignDataModule(pl.LightningDataModule):
         image_size: int | None = None,
         norm_stats: str = "compute",
         collect: Mapping[str, Any] | None = None,
+        benchmark: str | None = None,
         persistent_workers: bool = True,
         prefetch_factor: int = 2,
         drop_last: bool = False,
@@ -128,6 +132,7 @@ class AnchorAlignDataModule(pl.LightningDataModule):
         self.image_size = image_size
         self.norm_stats_spec = str(norm_stats)
         self.collect_kwargs = dict(collect) if collect is not None else None
+        self.benchmark = None if benchmark is None else str(benchmark)
         self.persistent_workers = persistent_workers
         self.prefetch_factor = prefetch_factor
         self.drop_last = drop_last

@@ -72,11 +72,15 @@ def validate_policy_config(cfg: DictConfig) -> None:
         raise ConfigError(f"policy.finetune must be one of {FINETUNE_MODES}, got '{ft}'")
     if pol.get("raw_features", "vision") not in RAW_FEATURES:
         raise ConfigError(f"policy.raw_features must be one of {RAW_FEATURES}, got '{pol.get('raw_features')}'")
+    # backbone.lora.enabled follows policy.finetune (train.yaml's lora_for_finetune); only an explicit
+    # backbone.lora.enabled=... override can still contradict it
     lora_on = _get(cfg, "backbone.lora.enabled")
     if ft == "lora" and lora_on is False:
-        raise ConfigError("policy.finetune=lora but backbone.lora.enabled=false: enable LoRA or use policy.finetune=full|frozen")
+        raise ConfigError("policy.finetune=lora but backbone.lora.enabled=false: drop the backbone.lora.enabled override "
+                          "(it follows policy.finetune) or use policy.finetune=full|frozen")
     if ft == "full" and lora_on:
-        raise ConfigError("policy.finetune=full but backbone.lora.enabled=true: set backbone.lora.enabled=false")
+        raise ConfigError("policy.finetune=full but backbone.lora.enabled=true: drop the backbone.lora.enabled override "
+                          "(it follows policy.finetune)")
     if ft == "frozen" and float(obj.get("lambda_anchor", 0)) > 0:
         raise ConfigError("policy.finetune=frozen with objective.lambda_anchor > 0: a frozen backbone cannot drift; "
                           "set objective.lambda_anchor=0")

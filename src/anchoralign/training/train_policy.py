@@ -2,6 +2,10 @@
 
 Run directory (Hydra's output dir): `.hydra/`, `checkpoints/` (`last.ckpt` + periodic),
 `tb/` (TensorBoard), `export/`, `eval/<benchmark>/results.{json,md}`, `metrics.json`.
+
+The evaluation after training and the `after_train` jobs are named by `_target_` in the config
+(train.yaml's `eval` node: evaluation/after_training.py) and called with the finished run: they live
+on floors above training (docs/design.md §1), which training does not import.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ import json
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,12 +23,48 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from anchoralign.models.policy import build_policy
+from anchoralign.data.normalize import NormStats
+from anchoralign.models.policy import VLAPolicy, build_policy
 from anchoralign.paths import run_dir
 from anchoralign.training.export import export_policy
 from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainedRun:
+    """What a job after training gets: the trained policy in memory and where the run's files are."""
+
+    policy: VLAPolicy
+    norm_stats: NormStats
+    meta: dict[str, Any]  # what a rollout needs to rebuild the inputs (cameras, image size, crop)
+    export_dir: Path
+    out_dir: Path
+    logger: Any | None  # the run's first logger (TensorBoard by default), or None
+    global_step: int
+
+
+def build_evaluator(cfg: DictConfig) -> Any | None:
+    """The evaluation after training (train.yaml's `eval` node), built before anything is trained so a
+    bad benchmark or a missing simulator package fails in seconds; None when there is none to run."""
+    if not cfg.get("eval_at_end", False):
+        return None
+    ev = cfg.get("eval")
+    if ev is None or ev.get("benchmark") is None:
+        log.info("eval_at_end: the data (data.benchmark: null) belongs to no benchmark this package can roll out "
+                 "in, so there is no evaluation after training; set eval.benchmark=NAME to evaluate on one "
+                 "(conf/benchmark/), or eval_at_end=false to silence this")
+        return None
+    if "_target_" not in ev:
+        raise ValueError("eval_at_end=true but the `eval` node has no _target_ (train.yaml sets "
+                         "anchoralign.evaluation.after_training.EvaluateAfterTraining); restore it or set eval_at_end=false")
+    try:
+        return instantiate(ev, _convert_="all")
+    except Exception as e:  # Hydra wraps the job's own error (unknown benchmark, simulator package missing)
+        cause = e.__cause__ or e
+        raise ValueError(f"the evaluation after training (eval.benchmark={ev.get('benchmark')}) cannot run: {cause}. "
+                         "Fix that, choose another eval.benchmark, or train without it: eval_at_end=false") from e
 
 
 def instantiate_named(node: DictConfig | None) -> list:
@@ -73,6 +114,7 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     if cfg.get("num_threads"):
         torch.set_num_threads(int(cfg.num_threads))
     pl.seed_everything(int(cfg.get("seed", 0)), workers=True)
+    evaluator = build_evaluator(cfg)
     resolved = OmegaConf.to_container(cfg, resolve=True)
 
     # --- data (collected on first use) ---------------------------------------------------
@@ -145,9 +187,11 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
             metrics.update(cb.metrics())
 
     # --- evaluation -----------------------------------------------------------------------
-    if cfg.get("eval_at_end", False):
+    if evaluator is not None:
         t0 = time.perf_counter()
-        metrics["eval"] = evaluate_at_end(cfg, policy, module, export_dir, out_dir, loggers, int(trainer.global_step))
+        run = TrainedRun(policy=policy, norm_stats=module.norm_stats, meta=module.meta, export_dir=export_dir,
+                         out_dir=out_dir, logger=loggers[0] if loggers else None, global_step=int(trainer.global_step))
+        metrics["eval"] = evaluator(run)
         metrics["time_s"]["eval"] = round(time.perf_counter() - t0, 1)
     # --- after-training jobs: named `_target_` nodes (e.g. the paper grid's suites and analyses,
     # sweeps/paper.yaml), each called with the run's paths; its returned dict goes into metrics.json.
@@ -167,40 +211,3 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     if "eval" in metrics:
         log.info("evaluation: %s", json.dumps(metrics["eval"], default=str))
     return metrics
-
-
-def evaluate_at_end(cfg, policy, module, export_dir: Path, out_dir: Path, loggers, step: int) -> dict:
-    from anchoralign.evaluation.runner import evaluate
-    from anchoralign.models.rollout import VLARolloutPolicy
-
-    ev = cfg.eval
-    workers = int(ev.get("workers", 1))
-    replan = ev.get("replan_every")
-    if workers > 1:
-        # Workers load the export themselves (a path pickles; a model need not).
-        from anchoralign.models.rollout import load_rollout_policy as _  # noqa: F401  (fail early if broken)
-
-        target: Any = _ExportFactory(str(export_dir))
-    else:
-        target = VLARolloutPolicy(policy, module.norm_stats, module.meta, name=str(export_dir))
-    tb = loggers[0] if loggers else None
-    policy.eval()
-    res = evaluate(target, ev.benchmark, episodes=ev.get("episodes"), workers=workers,
-                   out_dir=out_dir / "eval" / str(ev.benchmark), logger=tb, replan_every=replan,
-                   videos_per_cell=int(ev.get("videos_per_cell", 0)), seed=ev.get("seed"), max_steps=ev.get("max_steps"),
-                   checkpoint_name=str(export_dir), global_step=step, progress=bool(ev.get("progress", True)))
-    s = res.summary
-    return {"benchmark": str(ev.benchmark), "success_rate": s.get("pooled"), "episodes": s.get("episodes"),
-            "replan_every": replan, "summary": s}
-
-
-class _ExportFactory:
-    """Picklable `factory(env) -> RolloutPolicy` that loads the export in each eval worker."""
-
-    def __init__(self, path: str):
-        self.path = self.name = path
-
-    def __call__(self, env):
-        from anchoralign.models.rollout import load_rollout_policy
-
-        return load_rollout_policy(self.path)

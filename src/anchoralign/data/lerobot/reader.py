@@ -202,23 +202,23 @@ class LeRobotSource:
                 raise DatasetFormatError(
                     p, key, f"camera '{cam}' is mapped to a feature the dataset lacks "
                     f"(its video/image features: {[k for k, v in feats.items() if v.get('dtype') in ('video', 'image')]})",
-                    "set data.cameras to the dataset's keys")
+                    "set data.source.cameras.<camera> to one of them (LIBERO's names: data=lerobot_libero)")
             if feats[key].get("dtype") not in ("video", "image"):
                 raise DatasetFormatError(p, key, f"dtype {feats[key].get('dtype')!r} is not a camera (video or image)",
-                                         "map data.cameras to video or image features")
+                                         "map data.source.cameras.<camera> to a video or image feature")
         # `image` features are PNG/JPEG bytes inside the data parquet (e.g. HuggingFaceVLA/libero).
         self._image_cams = {c: k for c, k in self.cameras.items() if feats[k]["dtype"] == "image"}
         self._video_cams = {c: k for c, k in self.cameras.items() if feats[k]["dtype"] == "video"}
-        for key, what in ((self.state_key, "data.state_key"), (self.action_key, "data.action_key")):
+        for key, what in ((self.state_key, "data.source.state_key"), (self.action_key, "data.source.action_key")):
             if key not in feats:
                 raise DatasetFormatError(p, key, f"feature not in dataset (features: {sorted(feats)})",
                                          f"set {what} to one of them")
         self._action_dim = int(feats[self.action_key]["shape"][0])
         self._state_dim = int(feats[self.state_key]["shape"][0])
         self._action_idx = self._index_map(self.action_key, self._action_dim, ACTION_DIM, action_indices,
-                                           "data.action_indices")
+                                           "data.source.action_indices")
         self._state_idx = self._index_map(self.state_key, self._state_dim, PROPRIO_DIM, state_indices,
-                                          "data.state_indices")
+                                          "data.source.state_indices")
 
     def _index_map(self, key: str, have: int, want: int, indices, option: str) -> list[int]:
         if indices is None:
