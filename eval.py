@@ -1,7 +1,8 @@
-"""Score a policy under perturbations: `python eval.py ckpt=PATH|expert|random benchmark=NAME`.
+"""Score a policy under perturbations: `python eval.py ckpt=PATH|expert|random benchmark=NAME [episodes=N] [workers=W]`.
 
 Writes <run dir>/eval/<benchmark>/results.{json,md}, episodes.jsonl, videos/ and radar.png, and
-TensorBoard events to <run dir>/tb (conf/eval.yaml; DESIGN.md §4).
+TensorBoard events to <run dir>/tb (conf/eval.yaml; the rollout settings are conf/rollout/, shared
+with train.py's evaluation after training; docs/design.md §7).
 """
 
 import hydra
