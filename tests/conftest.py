@@ -25,3 +25,15 @@ def repo_root() -> Path:
 @pytest.fixture(scope="session")
 def conf_dir() -> Path:
     return CONF_DIR
+
+
+# pytest config's `timeout` (600 s) is the default tier's cap on one test; the slow and SLURM tiers
+# run minutes-long jobs (training runs, 60-episode rollouts, a cluster start-up), so their tests get an
+# hour unless they carry their own @pytest.mark.timeout.
+LONG_TIER_TIMEOUT_S = 3600
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("timeout") is None and (item.get_closest_marker("slow") or item.get_closest_marker("slurm")):
+            item.add_marker(pytest.mark.timeout(LONG_TIER_TIMEOUT_S))

@@ -51,6 +51,7 @@ def _compose(overrides):
         return compose(config_name="analyze", overrides=overrides)
 
 
+@pytest.mark.subprocess
 def test_cli_ground_truth_diagnostic_is_100_percent(dataset, tmp_path, repo_root):
     env = dict(os.environ, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa", OMP_NUM_THREADS="1")
     out = tmp_path / "run"

@@ -77,6 +77,7 @@ print("RESULT" + json.dumps(out))
 """
 
 
+@pytest.mark.subprocess
 def test_export_loads_in_a_fresh_process_without_the_pretrained_weights(tmp_path):
     """Each backbone family is built from its pretrained folder, exported, the folder deleted; a new
     process (no pretrained weights anywhere) loads the export and acts exactly as the original."""

@@ -186,6 +186,8 @@ def test_calvin_chain_protocol():
 
 
 # ---- Meta-World (installed here) -----------------------------------------------------------------
+@pytest.mark.mujoco
+@pytest.mark.rollout
 def test_metaworld_actions_and_expert():
     from anchoralign.sim.metaworld.env import from_metaworld, make_metaworld_env, to_metaworld
 

@@ -106,6 +106,7 @@ def test_gives_up_after_max_tries(tmp_path, monkeypatch):
     assert not any(p.name.startswith(".d.tmp") for p in tmp_path.iterdir())
 
 
+@pytest.mark.mujoco
 def test_real_world_one_episode(tmp_path):
     """The real TabletopEnv + ScriptedExpert, one episode at 32 px."""
     out = tmp_path / "real"
@@ -161,6 +162,8 @@ def test_stale_temp_dir_of_a_killed_writer_is_removed(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
 
 
+@pytest.mark.mujoco
+@pytest.mark.subprocess
 @pytest.mark.slow
 def test_worker_processes_collect_the_same_dataset(tmp_path):
     """workers=2 runs the expert in spawned processes; the kept episodes, their order and contents are

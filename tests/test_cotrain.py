@@ -128,6 +128,7 @@ def _cotrain_args(corpus, extra=()):
     return [f"cotrain.corpus={corpus}", "cotrain.batch_size=4", *extra]
 
 
+@pytest.mark.mujoco
 @pytest.mark.parametrize("exp", ["cotrain", "cotrain_ki"])
 def test_cotrain_experiments_run_3_steps(exp, dataset, vqa_corpus, tmp_path):
     from anchoralign.data.fast_tokenizer import FastTokenizer
@@ -180,6 +181,7 @@ def moving_dataset(tmp_path_factory):
     return root
 
 
+@pytest.mark.mujoco
 def test_diagnostic_runs_on_the_ki_checkpoint(moving_dataset, vqa_corpus, tmp_path):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -235,6 +237,7 @@ def test_llava_corpus_fills_every_camera_slot(tmp_path):
     assert float(b.images[0, 0, 0].mean()) == pytest.approx(1.0) and float(b.images[1, 0, 2].mean()) == pytest.approx(1.0)
 
 
+@pytest.mark.mujoco
 @pytest.mark.parametrize("case", ["missing", "empty", "bad_image", "heldout"])
 def test_bad_vqa_corpus_fails_before_training_naming_the_file(case, dataset, vqa_corpus, tmp_path):
     if case == "missing":
@@ -268,6 +271,8 @@ def test_cotrain_config_errors_come_before_any_data(overrides, match, tmp_path):
         run_main(cfg)
 
 
+@pytest.mark.mujoco
+@pytest.mark.subprocess
 @pytest.mark.slow  # a train.py subprocess: ~50 s on the shared 2-core box (the in-process runs above are the quick tier)
 def test_cli_train_py_cotrain_ki_3_steps(vqa_corpus, tmp_path):
     """The real entry point, as a user types it: python train.py +experiment=cotrain_ki trainer.max_steps=3."""

@@ -177,6 +177,7 @@ def test_unknown_keys_and_kind(no_sim, tmp_path):
         run_collect({"kind": "video", "out": str(tmp_path)})
 
 
+@pytest.mark.subprocess
 def test_hydra_struct_mode_rejects_unknown_key(repo_root, tmp_path):
     r = subprocess.run([sys.executable, "collect.py", "n_episode=5", f"out={tmp_path / 'x'}"], cwd=repo_root,
                        capture_output=True, text=True, timeout=120)

@@ -96,6 +96,7 @@ def test_val_is_not_augmented_train_is(ds):
         assert tb.images[b].min() >= 0 and tb.images[b].max() <= 1
 
 
+@pytest.mark.subprocess
 def test_workers_are_seeded_and_decode_after_fork(ds):
     root, _ = ds
     runs = []

@@ -5,8 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 
 from _runs import REPO, run, tiny_dataset  # noqa: F401
+
+pytestmark = [pytest.mark.ddp, pytest.mark.subprocess]
 
 
 def test_ddp_two_gloo_processes_with_an_all_stationary_rank(tmp_path: Path, tiny_dataset: Path) -> None:

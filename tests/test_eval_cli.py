@@ -22,6 +22,9 @@ def _cfg(conf_dir, tmp_path, *overrides):
     return cfg
 
 
+@pytest.mark.mujoco
+@pytest.mark.rollout
+@pytest.mark.timeout(900)
 def test_expert_on_tabletop_writes_the_run_dir(conf_dir, tmp_path):
     from anchoralign.evaluation.run import main
 
@@ -65,6 +68,7 @@ def test_vqa_dispatches_to_its_runner(conf_dir, tmp_path, monkeypatch):
     assert run.main(_cfg(conf_dir, tmp_path, "benchmark=vqa")) == "vqa" and seen["bench"] == "vqa"
 
 
+@pytest.mark.subprocess
 def test_cli_unknown_benchmark_message(repo_root, tmp_path):
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"}
     r = subprocess.run([sys.executable, str(repo_root / "eval.py"), "ckpt=expert", "benchmark=nope",
@@ -73,6 +77,9 @@ def test_cli_unknown_benchmark_message(repo_root, tmp_path):
     assert r.returncode != 0 and "benchmark/nope" in r.stderr and "tabletop_plus" in r.stderr
 
 
+@pytest.mark.subprocess
+@pytest.mark.mujoco
+@pytest.mark.rollout
 @pytest.mark.slow
 def test_cli_expert_and_random(repo_root, tmp_path):
     env = {**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"}

@@ -120,10 +120,12 @@ def _two_workers(start_method):
     assert all(recs[("clean", k)].success for k in range(3)) and recs[("die", 0)].success
 
 
+@pytest.mark.subprocess
 def test_two_workers_and_a_dead_worker_is_survived():
     _two_workers("fork")  # fork: fast here (no GL in the fake env); the product default is spawn
 
 
+@pytest.mark.subprocess
 @pytest.mark.slow
 def test_two_workers_spawn():
     _two_workers("spawn")
@@ -227,6 +229,8 @@ class CrashingExpert:
         return np.full_like(a, np.nan) if self.episode == self.bad and self.t == 3 else a
 
 
+@pytest.mark.mujoco
+@pytest.mark.rollout
 @pytest.mark.slow
 def test_real_env_crash_is_recorded_and_the_rebuilt_env_renders_right():
     from anchoralign.evaluation.benchmarks import load_benchmark
@@ -267,6 +271,7 @@ def test_progress_flags_become_rates_per_cell_and_a_table():
     assert Results.from_dict(Results("b", "c", 4, cells, s).to_dict()).cells[0].progress == cells[0].progress
 
 
+@pytest.mark.rollout
 @pytest.mark.mujoco
 def test_tabletop_progress_tells_a_standing_arm_from_the_expert():
     """The expert reaches, touches and lifts its target and touches nothing else; an arm that

@@ -25,6 +25,7 @@ def expert_chunks(tmp_path_factory):
     return dataset_chunks(src, stats, K, [0, 1]), dataset_chunks(src, stats, K, [2])
 
 
+@pytest.mark.mujoco
 def test_round_trip_on_expert_chunks_is_within_the_quantisation_bound(expert_chunks):
     fit_on, unseen = expert_chunks
     assert fit_on.shape[1:] == (K, D) and len(fit_on) > 100 and np.abs(fit_on).max() <= 1
@@ -43,12 +44,14 @@ def test_round_trip_on_expert_chunks_is_within_the_quantisation_bound(expert_chu
     assert np.abs(rec - unseen).max() <= 0.5 / 100.0 * np.sqrt(K)
 
 
+@pytest.mark.mujoco
 def test_bpe_compresses_more_with_a_larger_vocabulary(expert_chunks):
     fit_on, _ = expert_chunks
     n = {v: np.mean([len(i) for i in FastTokenizer.fit(fit_on, vocab_size=v).encode_batch(fit_on)]) for v in (100, 512)}
     assert n[512] < n[100] < K * D
 
 
+@pytest.mark.mujoco
 def test_saved_and_payload_tokenizers_encode_identically(expert_chunks, tmp_path):
     fit_on, unseen = expert_chunks
     tok = FastTokenizer.fit(fit_on)
@@ -61,6 +64,7 @@ def test_saved_and_payload_tokenizers_encode_identically(expert_chunks, tmp_path
         FastTokenizer.load(tmp_path)
 
 
+@pytest.mark.mujoco
 def test_undecodable_sequences_raise_a_clear_error(expert_chunks):
     fit_on, _ = expert_chunks
     tok = FastTokenizer.fit(fit_on)

@@ -11,6 +11,8 @@ from anchoralign.sim.perturbations.language import REPHRASE, REWRITE, LanguageRe
 from anchoralign.sim.perturbations.noise import NOISE_TYPES
 from anchoralign.sim.tabletop import sample_scene
 
+pytestmark = pytest.mark.mujoco
+
 PERTURBED = [a for a in AXES if a != "clean"]
 SEED = 1234
 

@@ -76,6 +76,7 @@ CAMERA = {  # mode -> (cam_pos, cam_quat) in the parent body's frame after Camer
 }
 
 
+@pytest.mark.mujoco
 @pytest.mark.parametrize("mode", sorted(CAMERA))
 def test_camera_perturbation_moves_the_camera_as_before(mode):
     m = mujoco.MjModel.from_xml_string(XML)

@@ -111,6 +111,7 @@ def test_sigkill_then_resume_matches_uninterrupted_standin(tmp_path: Path, stand
     _assert_same(ref, metrics(res))
 
 
+@pytest.mark.subprocess
 @pytest.mark.parametrize("stop", [4, pytest.param(5, marks=pytest.mark.slow)])
 def test_sigterm_saves_then_resumes_at_the_same_step(tmp_path: Path, standin_ref: dict, stop: int) -> None:
     """Preemption (SIGTERM, as `scontrol requeue` sends) with ModelCheckpoint(save_on_exception=True):

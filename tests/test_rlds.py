@@ -328,6 +328,7 @@ def test_matches_tensorflow_datasets(fx):  # pragma: no cover - needs the heavy 
 # ------------------------------------------------------------------------------------------ conversion
 
 
+@pytest.mark.subprocess
 def test_convert_cli_round_trips_through_lerobot_reader(tmp_path):
     from anchoralign.data.lerobot.reader import LeRobotSource
 

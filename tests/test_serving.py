@@ -181,6 +181,8 @@ def test_api_key_and_health(rollout):
         ServerConfig(api_key=" ")
 
 
+@pytest.mark.mujoco
+@pytest.mark.rollout
 def test_eval_through_the_server_matches_in_process(server, export, conf_dir, tmp_path):
     """eval.py's body with policy=ws://... and with ckpt=<export>: the same episodes, step for step."""
     from hydra import compose, initialize_config_dir
@@ -205,6 +207,8 @@ def test_eval_through_the_server_matches_in_process(server, export, conf_dir, tm
     assert all(r["alignment"] is not None for r in runs["served"])
 
 
+@pytest.mark.mujoco
+@pytest.mark.rollout
 def test_served_rollout_frames_equal_in_process(server, rollout):
     """The executed actions are the same: every rendered frame of an episode is identical (also when
     the env renders at another size than the policy's: the server resizes as in-process)."""

@@ -100,6 +100,7 @@ def test_multi_seed_sweep_on_slurm_resumes_a_requeued_job(cluster, tmp_path: Pat
             subprocess.run(["scancel", array], capture_output=True)
 
 
+@pytest.mark.ddp
 def test_multinode_sbatch_runs_lightning_ddp_through_srun(cluster, tmp_path: Path, tiny_dataset: Path) -> None:
     """slurm/multinode_ddp.sbatch on 1 node x 2 tasks: srun starts both ranks, Lightning's
     SLURMEnvironment joins them over gloo (trainer=ddp_cpu stands in for trainer=ddp's GPUs)."""

@@ -18,6 +18,8 @@ from anchoralign.sim.tabletop import (
 from anchoralign.sim.tabletop.scene import PlateSpec
 from anchoralign.sim.tabletop.vocabulary import tokenize_words
 
+pytestmark = pytest.mark.mujoco
+
 
 @pytest.fixture(scope="module")
 def env():

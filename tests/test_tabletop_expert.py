@@ -6,6 +6,8 @@ import pytest
 from anchoralign.evaluation.policy_api import RolloutPolicy
 from anchoralign.sim.tabletop import ScriptedExpert, TabletopConfig, TabletopEnv
 
+pytestmark = pytest.mark.mujoco
+
 
 @pytest.fixture(scope="module")
 def env():

@@ -35,6 +35,7 @@ def test_tiny_sizes(shipped):
         shipped.token_id(w)
 
 
+@pytest.mark.mujoco
 def test_shipped_weights_are_pretrained(shipped, tmp_path):
     """The pretraining record travels with the weights; the shipped model answers the corpus's word facts."""
     from anchoralign.data.vqa import VQACorpus, collect_vqa
@@ -94,6 +95,7 @@ def test_pretraining_scales_the_whole_vision_side_lr():
         VLMPretrainModule(bb, vision_lr_scale=0.0)
 
 
+@pytest.mark.mujoco
 def test_dense_patch_loss_reaches_only_the_vision_side_and_learns(tmp_path):
     """pretrain.patch_loss_weight: per-patch colour/kind read-outs of the projected patches."""
     from anchoralign.data.vqa import VQACorpus, collect_vqa

@@ -5,6 +5,8 @@ import pytest
 from anchoralign.benchmarks.tower_shapes import ARMS, main
 from anchoralign.data.vqa import collect_vqa
 
+pytestmark = pytest.mark.mujoco
+
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory):

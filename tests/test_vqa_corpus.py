@@ -116,6 +116,7 @@ def corpus_dir(tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.mujoco
 def test_corpus_round_trip(corpus_dir):
     out, summary = corpus_dir
     meta = json.loads((out / "meta.json").read_text())
@@ -163,6 +164,7 @@ def test_bad_arguments_fail_before_rendering(tmp_path):
         VQACorpus(tmp_path / "missing")
 
 
+@pytest.mark.mujoco
 def test_pretraining_refuses_a_corpus_smaller_than_it_asks_for(corpus_dir):
     from omegaconf import OmegaConf
 
@@ -174,6 +176,7 @@ def test_pretraining_refuses_a_corpus_smaller_than_it_asks_for(corpus_dir):
         ensure_corpus(OmegaConf.create({"corpus_dir": str(out), "n_scenes": 6000}))
 
 
+@pytest.mark.mujoco
 def test_segmentation_is_stored_and_labels_each_object(corpus_dir):
     """Instance labels round-trip, and each object's projected centre lands on its own label."""
     from anchoralign.sim.tabletop.env import CAMERA_NAMES, SEG_GRIPPER, SEG_PLATE
@@ -207,6 +210,7 @@ def test_segmentation_is_stored_and_labels_each_object(corpus_dir):
     assert total >= 15 and hits >= 0.8 * total  # the rest: hidden behind another object or the arm
 
 
+@pytest.mark.mujoco
 def test_a_version_1_corpus_says_how_to_get_segmentation(corpus_dir, tmp_path):
     import shutil
 

@@ -84,6 +84,7 @@ def small_corpus(tmp_path_factory):
     return out
 
 
+@pytest.mark.mujoco
 def test_score_a_real_backbone_folder_on_a_corpus(small_corpus, tmp_path):
     from anchoralign.models.backbones.tiny import build_tiny_vlm
 
