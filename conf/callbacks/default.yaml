@@ -26,3 +26,11 @@ vqa_retention:                  # held-out VQA accuracy of the backbone during f
     max_items: 300              # questions per scoring (a few seconds on a CPU)
     generate_scenes: 300        # render a small corpus when the folder is missing (~15 s)
     generate_image_size: 128    # at the tiny VLM's input size
+head_warmup:                    # LP-FT: the new action head first trains on cached backbone features (training/head_warmup.py)
+  _target_: anchoralign.training.head_warmup.HeadWarmup
+  steps: 0                      # 0: off
+  batch_size: 64
+  lr: 1.0e-3
+  augmented_views: 0            # extra cached passes through the train augmentation
+  cache_batch_size: 32          # frames per backbone pass while caching
+  seed: ${oc.select:seed,0}

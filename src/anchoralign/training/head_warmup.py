@@ -1,0 +1,236 @@
+"""Head warm-up: train the new action head on cached backbone features before finetuning (LP-FT).
+
+A freshly initialised action head learns from the backbone's states, and at the start of
+finetuning those states are the pretrained backbone's: LoRA's B matrices start at zero, the
+frozen arm never changes them, full finetuning starts from the pretrained weights. So the head's
+whole input, per frame, is a fixed function of (images, instruction) until the backbone moves:
+it can be computed once per frame and the head trained on that cache for thousands of steps,
+each costing the head alone. On the embedded default on one CPU core a cached head step at
+batch 64 took 0.25 s where a LoRA step with the anchor's teacher takes ~1 s at batch 16, and the
+head's training L1 fell from 0.24 to 0.07 in 1,000 cached steps where 600 finetuning steps
+reached 0.18 (docs/design.md §6.8, experiments/README.md "frozen_head").
+
+The warm-up is linear probing before finetuning (LP-FT, Kumar et al. 2022): finetuning then
+starts from a head that already acts, so the backbone's early gradients are not the noise of a
+random head, which is what distorts pretrained features; that is also what anchoring guards.
+
+What it caches: the frames of the train split through `policy.encode` (the action queries at
+their current values, the backbone in eval mode, no graph), as fp16 per-layer raw and query
+states, with `augmented_views` extra passes through the DataModule's train-split augmentation.
+It trains the action head and the proprio projector (what reads the cache) with AdamW on
+L_action; nothing else moves. A resumed run skips it: its checkpoint already holds the warmed head.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import lightning.pytorch as pl
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+from anchoralign.data.schema import collate
+from anchoralign.models.heads.base import HeadContext
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class HeadWarmupConfig:
+    steps: int = 0  # 0: no warm-up
+    batch_size: int = 64
+    lr: float = 1.0e-3
+    weight_decay: float = 0.01
+    min_lr_ratio: float = 0.1  # cosine from lr to lr * min_lr_ratio
+    augmented_views: int = 0  # extra cached passes over the train frames through the train augmentation
+    cache_batch_size: int = 32
+    seed: int = 0
+
+    def __post_init__(self):
+        if int(self.steps) < 0 or int(self.batch_size) < 1 or int(self.cache_batch_size) < 1:
+            raise ValueError(f"head_warmup: steps must be >= 0 and batch sizes >= 1, got steps={self.steps}, "
+                             f"batch_size={self.batch_size}, cache_batch_size={self.cache_batch_size}")
+        if not self.lr > 0 or not 0 <= self.min_lr_ratio <= 1 or int(self.augmented_views) < 0:
+            raise ValueError(f"head_warmup: lr must be > 0, min_lr_ratio in [0, 1], augmented_views >= 0; got "
+                             f"lr={self.lr}, min_lr_ratio={self.min_lr_ratio}, augmented_views={self.augmented_views}")
+
+
+@dataclass
+class CachedContexts:
+    """The action head's inputs for N frames, and their targets."""
+
+    raw: torch.Tensor  # [N, L, Nr, d] fp16
+    raw_mask: torch.Tensor | None  # [N, Nr] bool, None when every position is real
+    queries: torch.Tensor  # [N, L, Q, d] fp16
+    proprio: torch.Tensor  # [N, 8] normalised
+    actions: torch.Tensor  # [N, K, 7] normalised
+    is_pad: torch.Tensor  # [N, K] bool
+
+    def __len__(self) -> int:
+        return int(self.raw.shape[0])
+
+    def context(self, idx: torch.Tensor, proprio_projector: nn.Module, use_proprio: bool = True) -> HeadContext:
+        raw, q = self.raw[idx].float(), self.queries[idx].float()
+        p = proprio_projector(self.proprio[idx]).unsqueeze(1)
+        if not use_proprio:  # as VLAPolicy.encode
+            p = torch.zeros_like(p)
+        return HeadContext(raw_states=tuple(raw.unbind(1)), raw_mask=None if self.raw_mask is None else self.raw_mask[idx],
+                           query_states=tuple(q.unbind(1)), tokens=raw[:, 0, :1],
+                           tokens_mask=torch.ones(len(idx), 1, dtype=torch.bool), proprio=p)
+
+
+@torch.no_grad()
+def cache_contexts(policy, loader, desc: str = "cache", progress: bool = True) -> CachedContexts:
+    """Run `policy.encode` over `loader` once (eval mode, no graph) and keep what the head reads."""
+    from tqdm.auto import tqdm
+
+    was_training = policy.training
+    policy.eval()
+    raws, masks, qs, ps, acts, pads = [], [], [], [], [], []
+    try:
+        for b in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
+            _, ctx, _ = policy.encode(b.images, b.instructions, b.proprio)
+            r = torch.stack(ctx.raw_states, 1).half()
+            raws.append(r)
+            masks.append(torch.ones(r.shape[0], r.shape[2], dtype=torch.bool) if ctx.raw_mask is None else ctx.raw_mask)
+            qs.append(torch.stack(ctx.query_states, 1).half())
+            ps.append(b.proprio)
+            acts.append(b.actions)
+            pads.append(b.action_is_pad)
+    finally:
+        policy.train(was_training)
+    if not raws:
+        raise ValueError(f"{desc}: the loader yielded no frames to cache")
+    n = max(r.shape[2] for r in raws)  # vision_text: prompts differ in length
+    raw = torch.cat([nn.functional.pad(r, (0, 0, 0, n - r.shape[2])) for r in raws])
+    mask = torch.cat([nn.functional.pad(m, (0, n - m.shape[1]), value=False) for m in masks])
+    return CachedContexts(raw, None if bool(mask.all()) else mask, torch.cat(qs), torch.cat(ps), torch.cat(acts),
+                          torch.cat(pads))
+
+
+def concat(parts: list[CachedContexts]) -> CachedContexts:
+    if len(parts) == 1:
+        return parts[0]
+    n = max(p.raw.shape[2] for p in parts)
+
+    def mask(p):
+        m = torch.ones(len(p), p.raw.shape[2], dtype=torch.bool) if p.raw_mask is None else p.raw_mask
+        return nn.functional.pad(m, (0, n - m.shape[1]), value=False)
+
+    m = torch.cat([mask(p) for p in parts])
+    return CachedContexts(torch.cat([nn.functional.pad(p.raw, (0, 0, 0, n - p.raw.shape[2])) for p in parts]),
+                          None if bool(m.all()) else m, torch.cat([p.queries for p in parts]),
+                          torch.cat([p.proprio for p in parts]), torch.cat([p.actions for p in parts]),
+                          torch.cat([p.is_pad for p in parts]))
+
+
+def head_l1(policy, data: CachedContexts, batch: int = 256) -> float:
+    """L_action (masked L1, normalised units) of the policy's head over a cache."""
+    head = policy.action_head
+    was = head.training
+    head.eval()
+    tot, n = 0.0, 0
+    try:
+        with torch.no_grad():
+            for s in range(0, len(data), batch):
+                idx = torch.arange(s, min(s + batch, len(data)))
+                loss = head.loss(data.context(idx, policy.proprio_projector, policy.use_proprio),
+                                 data.actions[idx], data.is_pad[idx]).loss
+                tot, n = tot + float(loss) * len(idx), n + len(idx)
+    finally:
+        head.train(was)
+    return tot / max(1, n)
+
+
+def fit_head(policy, data: CachedContexts, cfg: HeadWarmupConfig, log_fn=None, progress: bool = True) -> list[float]:
+    """Train the action head + proprio projector on cached contexts; returns the loss every 100 steps."""
+    from tqdm.auto import tqdm
+
+    params = [p for m in (policy.action_head, policy.proprio_projector) for p in m.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps = int(cfg.steps)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / max(1, steps)))))
+    g = torch.Generator().manual_seed(int(cfg.seed))
+    policy.action_head.train()
+    policy.proprio_projector.train()
+    curve, window = [], []
+    bar = tqdm(range(steps), desc="head warm-up", unit="step", disable=not progress)
+    for step in bar:
+        idx = torch.randint(0, len(data), (int(cfg.batch_size),), generator=g)
+        loss = policy.action_head.loss(data.context(idx, policy.proprio_projector, policy.use_proprio),
+                                       data.actions[idx], data.is_pad[idx]).loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        window.append(float(loss))
+        if (step + 1) % 100 == 0 or step + 1 == steps:
+            curve.append(sum(window) / len(window))
+            window = []
+            bar.set_postfix(loss=f"{curve[-1]:.4f}")
+            if log_fn is not None:
+                log_fn({"warmup/loss_action": curve[-1], "warmup/lr": sched.get_last_lr()[0]}, step + 1)
+    return curve
+
+
+def cache_datamodule(policy, datamodule, cfg: HeadWarmupConfig, progress: bool = True) -> tuple[CachedContexts, CachedContexts | None]:
+    """The train split (un-augmented, plus `augmented_views` augmented passes) and the val split."""
+    from anchoralign.data.datamodule import AugmentCollate
+
+    bs = int(cfg.cache_batch_size)
+    parts = [cache_contexts(policy, DataLoader(datamodule.train_set, batch_size=bs, collate_fn=collate),
+                            "cache train frames", progress)]
+    aug = getattr(datamodule, "augment", None)
+    if cfg.augmented_views and aug is None:
+        raise ValueError("head_warmup.augmented_views > 0 but the data has no augmentation (data.augment=null)")
+    for v in range(int(cfg.augmented_views)):
+        torch.manual_seed(int(cfg.seed) + 1 + v)
+        parts.append(cache_contexts(policy, DataLoader(datamodule.train_set, batch_size=bs, collate_fn=AugmentCollate(aug)),
+                                    f"cache augmented view {v + 1}", progress))
+    val_set = getattr(datamodule, "val_set", None)
+    val = None
+    if val_set is not None and len(val_set):
+        val = cache_contexts(policy, DataLoader(val_set, batch_size=bs, collate_fn=collate), "cache val frames", progress)
+    return concat(parts), val
+
+
+class HeadWarmup(pl.Callback):
+    """Runs the warm-up at the start of `fit` (not when resuming); logs `warmup/*`."""
+
+    def __init__(self, **kw):
+        self.cfg = HeadWarmupConfig(**kw)
+        self.result: dict[str, float] = {}
+
+    def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not self.cfg.steps or trainer.ckpt_path or trainer.global_step > 0:
+            return
+        dm = trainer.datamodule
+        if dm is None or getattr(dm, "train_set", None) is None:
+            raise ValueError("head_warmup needs the run's DataModule (set up before fit)")
+        policy = pl_module.policy
+        t0 = time.perf_counter()
+        train, val = cache_datamodule(policy, dm, self.cfg, progress=trainer.is_global_zero)
+        t_cache = time.perf_counter() - t0
+        logger = trainer.logger
+
+        def log_fn(metrics, step):
+            if logger is not None:
+                logger.log_metrics(metrics, step=step)
+
+        before_val = head_l1(policy, val) if val is not None else float("nan")
+        curve = fit_head(policy, train, self.cfg, log_fn, progress=trainer.is_global_zero)
+        self.result = {"frames": len(train), "cache_s": round(t_cache, 1), "train_s": round(time.perf_counter() - t0 - t_cache, 1),
+                       "loss_action_final": curve[-1] if curve else float("nan"),
+                       "val_loss_action_before": before_val,
+                       "val_loss_action_after": head_l1(policy, val) if val is not None else float("nan")}
+        log_fn({"warmup/val_loss_action": self.result["val_loss_action_after"]}, int(self.cfg.steps))
+        log.info("head warm-up: %d cached frames in %.0f s, %d steps in %.0f s; train L_action %.4f, val %.4f -> %.4f",
+                 len(train), t_cache, self.cfg.steps, self.result["train_s"], self.result["loss_action_final"],
+                 before_val, self.result["val_loss_action_after"])
+        pl_module.train()

@@ -1,0 +1,100 @@
+"""Head warm-up (LP-FT): the cache holds exactly what the head reads, training on it fits, resumes skip it."""
+
+from types import SimpleNamespace
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from anchoralign.data.schema import Batch
+from anchoralign.models.policy import build_policy
+from anchoralign.training.head_warmup import HeadWarmup, HeadWarmupConfig, cache_contexts, concat, fit_head, head_l1
+
+CONFIG = {
+    "backbone": {"_target_": "anchoralign.models.backbones.factory.tiny_vlm", "pretrained": False, "num_cameras": 2,
+                 "lora": {"enabled": True, "r": 4, "alpha": 8}},
+    "action_head": {"_target_": "anchoralign.models.heads.BridgeAttentionHead", "_partial_": True, "chunk_size": 4,
+                    "num_heads": 4},
+    "policy": {"num_action_queries": 4, "finetune": "lora", "raw_features": "vision_text"},
+}
+INSTR = ["pick up the red mug", "pick up the blue can and place it on the plate"]
+
+
+def batches(n=3, B=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for i in range(n):
+        a = torch.rand(B, 4, 7, generator=g) * 2 - 1
+        a[..., 6] = (a[..., 6] > 0).float()
+        pad = torch.zeros(B, 4, dtype=torch.bool)
+        pad[0, 3] = True
+        out.append(Batch(images=torch.rand(B, 2, 3, 64, 64, generator=g), instructions=[INSTR[(i + j) % 2] for j in range(B)],
+                         proprio=torch.randn(B, 8, generator=g), actions=a, action_is_pad=pad,
+                         episode_index=torch.zeros(B, dtype=torch.long), frame_index=torch.arange(B)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return build_policy(OmegaConf.create(CONFIG))
+
+
+def test_cached_context_gives_the_heads_own_prediction(policy):
+    data = batches()
+    cache = cache_contexts(policy, data, progress=False)
+    L, d = policy.backbone.num_layers, policy.hidden_size
+    assert len(cache) == 12 and cache.raw.shape[:2] == (12, L) and cache.raw.shape[-1] == d
+    assert cache.queries.shape == (12, L, 4, d) and cache.raw.dtype == torch.float16
+    assert cache.raw_mask is not None  # vision_text: the two prompts differ in length
+    b = data[1]
+    policy.eval()
+    with torch.no_grad():
+        direct = policy.predict_actions(b.images, b.instructions, b.proprio)
+        cached = policy.action_head.predict(cache.context(torch.arange(4, 8), policy.proprio_projector))
+    torch.testing.assert_close(cached, direct, atol=2e-2, rtol=0)  # fp16 storage
+    both = concat([cache, cache_contexts(policy, data[:1], progress=False)])
+    assert len(both) == 16 and torch.equal(both.actions[12:], data[0].actions)
+
+
+def test_fit_head_fits_the_cache_and_moves_only_the_head(policy):
+    cache = cache_contexts(policy, batches(n=2), progress=False)
+    before = head_l1(policy, cache)
+    frozen = {n: p.detach().clone() for n, p in policy.backbone.named_parameters()}
+    q = policy.action_queries.detach().clone()
+    curve = fit_head(policy, cache, HeadWarmupConfig(steps=300, batch_size=8, lr=3e-3), progress=False)
+    after = head_l1(policy, cache)
+    assert len(curve) == 3 and after < 0.6 * before, (before, after)
+    assert all(torch.equal(p, frozen[n]) for n, p in policy.backbone.named_parameters())
+    assert torch.equal(policy.action_queries, q)
+
+
+def test_warmup_skips_resumed_runs_and_checks_its_settings():
+    cb = HeadWarmup(steps=10)
+    trainer = SimpleNamespace(ckpt_path="last.ckpt", global_step=0, datamodule=None)
+    cb.on_fit_start(trainer, None)  # a resumed run: nothing to do, nothing touched
+    assert cb.result == {}
+    with pytest.raises(ValueError, match="needs the run's DataModule"):
+        HeadWarmup(steps=10).on_fit_start(SimpleNamespace(ckpt_path=None, global_step=0, datamodule=None), None)
+    with pytest.raises(ValueError, match="steps must be >= 0"):
+        HeadWarmupConfig(steps=-1)
+    with pytest.raises(ValueError, match="min_lr_ratio in"):
+        HeadWarmupConfig(steps=1, min_lr_ratio=2)
+
+
+def test_train_py_warms_the_head_up_before_finetuning(dataset, tmp_path):
+    """`callbacks.head_warmup.steps=N`: N cached head steps logged as warmup/*, then finetuning."""
+    from anchoralign.training.run import main as run_main
+
+    from test_train import composed, read_scalars, small
+
+    cfg = composed(small(dataset, tmp_path, ["callbacks.head_warmup.steps=20", "callbacks.head_warmup.batch_size=8",
+                                             "callbacks.head_warmup.cache_batch_size=4"]))
+    m = run_main(cfg)
+    assert m["global_step"] == 3
+    scalars = read_scalars(tmp_path / "tb")
+    assert len(scalars["warmup/loss_action"]) == 1 and scalars["warmup/val_loss_action"][0] > 0
+    assert "train/loss_action" in scalars
+
+
+from test_train import dataset  # noqa: E402,F401  (the synthetic LeRobot dataset fixture)
