@@ -40,13 +40,21 @@ checkpoint had already trained on, so workers' augmentation streams replay too. 
 the callback start fresh workers each epoch (persistent workers would carry their RNG across
 epochs). Exact when the model itself draws no random numbers while training (true of the default
 heads with dropout 0; the flow-matching head samples noise).
+
+Why not torchdata's ``StatefulDataLoader`` (which Lightning 2.6 checkpoints through its
+``state_dict``): it saves the sampler position and the workers' base seed, but not the global torch
+RNG that in-process augmentation draws from with ``num_workers=0`` (the tests, one-core runs), so
+the per-epoch seeding above would stay; Lightning's SIGTERM-in-the-last-batch counter quirk (handled
+in ``on_train_start``) is in the loop, not the loader, and would stay too; and it adds a runtime
+dependency (torchdata 0.11: torch, requests, urllib3). The loaders are found through the public
+``trainer.train_dataloader``.
 """
 
 from __future__ import annotations
 
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import lightning.pytorch as pl
 import torch
@@ -228,8 +236,9 @@ class ResumableDataLoader(DataLoader):
 
 
 def _train_loaders(trainer: "pl.Trainer") -> list[ResumableDataLoader]:
-    loader = trainer.fit_loop._combined_loader
-    flat = loader.flattened if loader is not None else []
+    loaders = trainer.train_dataloader  # one loader, or a list / dict of them (Lightning's CombinedLoader iterables)
+    flat = list(loaders.values()) if isinstance(loaders, Mapping) else list(loaders) if isinstance(
+        loaders, (list, tuple)) else [] if loaders is None else [loaders]
     return [dl for dl in flat if isinstance(dl, ResumableDataLoader)]
 
 
