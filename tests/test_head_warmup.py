@@ -98,3 +98,19 @@ def test_train_py_warms_the_head_up_before_finetuning(dataset, tmp_path):
 
 
 from test_train import dataset  # noqa: E402,F401  (the synthetic LeRobot dataset fixture)
+
+
+def test_the_cache_sees_frames_as_the_rollout_does():
+    """Trained with random crops, a policy is rolled out on the centre crop (models/rollout.py):
+    the warm-up caches that view, not the raw frame."""
+    from anchoralign.data.schema import Sample
+    from anchoralign.data.transforms import center_crop_resize
+    from anchoralign.training.head_warmup import EvalViewCollate
+
+    imgs = torch.rand(2, 3, 32, 32)
+    s = Sample(images=imgs, instruction="x", proprio=torch.zeros(8), actions=torch.zeros(4, 7),
+               action_is_pad=torch.zeros(4, dtype=torch.bool), episode_index=0, frame_index=0)
+    cropped = EvalViewCollate(0.9)([s]).images[0]
+    torch.testing.assert_close(cropped, center_crop_resize(imgs, 0.9))
+    assert not torch.allclose(cropped, imgs)
+    assert torch.equal(EvalViewCollate(None)([s]).images[0], imgs)

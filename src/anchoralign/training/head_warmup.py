@@ -179,24 +179,47 @@ def fit_head(policy, data: CachedContexts, cfg: HeadWarmupConfig, log_fn=None, p
     return curve
 
 
+class EvalViewCollate:
+    """`collate`, then the rollout's view of the frames: the centre crop of the training crop's area
+    (models/rollout.py applies it to every observation when the run trained with random crops)."""
+
+    def __init__(self, crop_area: float | None):
+        self.crop_area = crop_area
+
+    def __call__(self, samples):
+        from anchoralign.data.transforms import center_crop_resize
+
+        batch = collate(samples)
+        if self.crop_area and float(self.crop_area) < 1:
+            batch.images = center_crop_resize(batch.images, float(self.crop_area))
+        return batch
+
+
 def cache_datamodule(policy, datamodule, cfg: HeadWarmupConfig, progress: bool = True) -> tuple[CachedContexts, CachedContexts | None]:
-    """The train split (un-augmented, plus `augmented_views` augmented passes) and the val split."""
+    """The train split as the rollout sees it (plus `augmented_views` passes through the train
+    augmentation) and the val split, also as the rollout sees it."""
     from anchoralign.data.datamodule import AugmentCollate
 
-    bs = int(cfg.cache_batch_size)
-    parts = [cache_contexts(policy, DataLoader(datamodule.train_set, batch_size=bs, collate_fn=collate),
-                            "cache train frames", progress)]
     aug = getattr(datamodule, "augment", None)
+    eval_view = EvalViewCollate(getattr(aug, "crop_area", None))
+    bs = int(cfg.cache_batch_size)
+    # the DataModule's loader workers decode the next frames while this process encodes
+    workers = int(getattr(datamodule, "num_workers", 0) or 0)
+
+    def loader(ds, collate_fn):
+        return DataLoader(ds, batch_size=bs, collate_fn=collate_fn, num_workers=workers)
+
+    parts = [cache_contexts(policy, loader(datamodule.train_set, eval_view), "cache train frames", progress)]
     if cfg.augmented_views and aug is None:
         raise ValueError("head_warmup.augmented_views > 0 but the data has no augmentation (data.augment=null)")
     for v in range(int(cfg.augmented_views)):
         torch.manual_seed(int(cfg.seed) + 1 + v)
-        parts.append(cache_contexts(policy, DataLoader(datamodule.train_set, batch_size=bs, collate_fn=AugmentCollate(aug)),
+        parts.append(cache_contexts(policy, loader(datamodule.train_set, AugmentCollate(aug)),
                                     f"cache augmented view {v + 1}", progress))
     val_set = getattr(datamodule, "val_set", None)
     val = None
     if val_set is not None and len(val_set):
-        val = cache_contexts(policy, DataLoader(val_set, batch_size=bs, collate_fn=collate), "cache val frames", progress)
+        val = cache_contexts(policy, loader(val_set, eval_view), "cache val frames", progress)
     return concat(parts), val
 
 
