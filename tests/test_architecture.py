@@ -25,11 +25,7 @@ BASE = -1  # anchoralign/__init__.py, anchoralign/paths.py
 # Known debt (issue 21), each entry "importer module -> imported name" with its reason; the comment
 # above each group names the fix. An entry that no longer matches fails the test, so the list only
 # shrinks.
-ALLOWED: dict[tuple[str, str], str] = {
-    # The training entry point evaluates the finished policy in the same job (train.py's eval block).
-    # Fix: the train-then-evaluate sequence to the entry point's floor (an `eval` group run after fit).
-    ("anchoralign.training.train_policy", "anchoralign.evaluation.runner.evaluate"): "train.py evaluates at the end",
-}
+ALLOWED: dict[tuple[str, str], str] = {}
 
 
 def floor_of(module: str) -> int:
