@@ -9,7 +9,7 @@ num_cameras: 2
 dtype: bfloat16
 freeze_lm_head: true
 lora:                   # paper: r=64, alpha=128, all linear layers
-  enabled: ${lora_for_finetune.${policy.finetune}}  # follows policy.finetune (train.yaml)
+  enabled: ${oc.select:lora_for_finetune.${oc.select:policy.finetune,lora},true}  # follows policy.finetune (train.yaml); true loaded alone
   r: 64
   alpha: 128
   dropout: 0.0

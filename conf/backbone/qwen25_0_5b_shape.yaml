@@ -9,7 +9,7 @@ tower_layers: 2
 num_layers: 24          # Qwen2.5-0.5B's depth; the CPU benchmark preset runs 4 (floor within 0.5%)
 freeze_lm_head: true
 lora:                   # paper: r=64, alpha=128, all linear layers
-  enabled: ${lora_for_finetune.${policy.finetune}}  # follows policy.finetune (train.yaml)
+  enabled: ${oc.select:lora_for_finetune.${oc.select:policy.finetune,lora},true}  # follows policy.finetune (train.yaml); true loaded alone
   r: 64
   alpha: 128
   dropout: 0.0

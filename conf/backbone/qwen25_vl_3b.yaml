@@ -7,7 +7,7 @@ attn_implementation: sdpa
 image_pixels: 50176     # 224x224 -> 64 visual tokens per image
 freeze_lm_head: true
 lora:
-  enabled: ${lora_for_finetune.${policy.finetune}}  # follows policy.finetune (train.yaml)
+  enabled: ${oc.select:lora_for_finetune.${oc.select:policy.finetune,lora},true}  # follows policy.finetune (train.yaml); true loaded alone
   r: 64
   alpha: 128
   dropout: 0.0

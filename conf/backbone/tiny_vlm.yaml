@@ -8,7 +8,7 @@ freeze_lm_head: true    # alignment reads through the frozen LM head
 # LoRA on every linear layer but the LM head. The paper's r=64 on d=896 is r/d ~ 7%; the tiny LM has
 # d=128, so r=8 (6%) keeps the same relative capacity; alpha = 2r keeps the paper's scale of 2.
 lora:
-  enabled: ${lora_for_finetune.${policy.finetune}}  # follows policy.finetune (train.yaml)
+  enabled: ${oc.select:lora_for_finetune.${oc.select:policy.finetune,lora},true}  # follows policy.finetune (train.yaml); true loaded alone
   r: 8
   alpha: 16
   dropout: 0.0

@@ -52,9 +52,9 @@ def build_evaluator(cfg: DictConfig) -> Any | None:
         return None
     ev = cfg.get("eval")
     if ev is None or ev.get("benchmark") is None:
-        log.info("eval_at_end: the data (data.benchmark: null) belongs to no benchmark this package can roll out "
-                 "in, so there is no evaluation after training; set eval.benchmark=NAME to evaluate on one "
-                 "(conf/benchmark/), or eval_at_end=false to silence this")
+        log.info("eval_at_end: eval.benchmark is null (it follows data.benchmark: the data belongs to no world this "
+                 "package rolls out in), so there is no evaluation after training; set eval.benchmark=NAME "
+                 "(conf/benchmark/) to evaluate on one, or eval_at_end=false to silence this")
         return None
     if "_target_" not in ev:
         raise ValueError("eval_at_end=true but the `eval` node has no _target_ (train.yaml sets "
