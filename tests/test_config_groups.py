@@ -36,7 +36,7 @@ def data_cfg(group, *overrides):
         return compose(group, overrides=list(overrides))
 
 
-ROLLOUT = {"episodes": None, "workers": 2, "replan_every": None, "max_steps": None, "videos_per_cell": 2,
+ROLLOUT = {"episodes": None, "workers": 2, "replan_every": 4, "max_steps": None, "videos_per_cell": 2,
            "seed": None, "progress": True}
 
 

@@ -4,7 +4,7 @@ model_checkpoint:
   dirpath: ${paths.output_dir}/checkpoints
   filename: "step_{step:06d}"
   auto_insert_metric_name: false
-  every_n_train_steps: 500      # periodic checkpoints (plus last.ckpt)
+  every_n_train_steps: 100      # periodic checkpoints (plus last.ckpt)
   save_top_k: -1
   save_last: true
   save_on_train_epoch_end: false
@@ -28,7 +28,9 @@ vqa_retention:                  # held-out VQA accuracy of the backbone during f
     generate_image_size: 128    # at the tiny VLM's input size
 head_warmup:                    # LP-FT: the new action head first trains on cached backbone features (training/head_warmup.py)
   _target_: anchoralign.training.head_warmup.HeadWarmup
-  steps: 0                      # 0: off
+  # 2,500 cached steps at batch 64: val L_action 0.097 where 600 uncached LoRA steps reached 0.17
+  # (docs/design.md §6.8); ~4 steps/s on one core after a ~4.5 min cache of the 7,636 train frames
+  steps: 2500                   # 0: off
   batch_size: 64
   lr: 1.0e-3
   augmented_views: 0            # extra cached passes through the train augmentation

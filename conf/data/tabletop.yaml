@@ -13,7 +13,7 @@ source:
   state_key: observation.state
   action_key: action
 chunk_size: ${oc.select:action_head.chunk_size,8}  # K: follows the action head
-batch_size: 32
+batch_size: 16             # a LoRA step with the anchor's teacher: ~1 s at 16 on one core
 num_workers: 2             # 2 cores: two persistent workers decode + augment
 val_num_workers: 1
 val_fraction: 0.1          # split by episode, seeded

@@ -233,6 +233,9 @@ class HeadWarmup(pl.Callback):
     def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if not self.cfg.steps or trainer.ckpt_path or trainer.global_step > 0:
             return
+        if not hasattr(pl_module, "policy"):  # VLM pretraining shares the callbacks group: no action head there
+            log.info("head_warmup: %s has no policy, nothing to warm up", type(pl_module).__name__)
+            return
         dm = trainer.datamodule
         if dm is None or getattr(dm, "train_set", None) is None:
             raise ValueError("head_warmup needs the run's DataModule (set up before fit)")
