@@ -10,7 +10,9 @@ defaults:
   - action_head: bridge_attention
   - objective: anchor_align
   - ablation: none
-  - policy: vla_adapter       # conf/policy/: the VLAPolicy around the backbone
+  # conf/vla_policy/: the VLAPolicy around the backbone, at `policy` (policy.raw_features=...). The group
+  # is not named `policy`: eval.py's `policy=ws://HOST:PORT` would then parse as a group choice.
+  - vla_policy@policy: vla_adapter
   - optim: adamw              # conf/optim/: optimiser and lr schedule
   - rollout@eval: default     # conf/rollout/: how the evaluation after training rolls out (eval.episodes=N ...)
   - trainer: default
@@ -31,7 +33,7 @@ num_threads: 1            # torch intra-op threads: 1 (2 threads on 2 shared cor
 tags: [anchor_align]
 
 # LoRA adapters exist exactly in the arm that trains them: every conf/backbone/*.yaml reads
-# lora.enabled from this table by policy.finetune (conf/policy/), so the two cannot disagree.
+# lora.enabled from this table by policy.finetune (conf/vla_policy/), so the two cannot disagree.
 lora_for_finetune: {lora: true, full: false, frozen: false}
 
 eval:                     # the evaluation after training (eval_at_end); rollout settings: conf/rollout/

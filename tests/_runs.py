@@ -37,7 +37,7 @@ def tiny_train_args(data_root: Path, steps: int = 6, every: int = 2) -> list[str
     return [
         f"data.root={data_root}", "data.collect=null", "data.batch_size=2", "data.num_workers=0",
         "data.val_num_workers=0", "backbone.pretrained=false", "logger=none", "eval_at_end=false",
-        "callbacks.progress_bar=null", "callbacks.vqa_retention=null", f"trainer.max_steps={steps}", "trainer.limit_val_batches=0",
+        "callbacks.progress_bar=null", "callbacks.vqa_retention=null", "callbacks.head_warmup.steps=0", f"trainer.max_steps={steps}", "trainer.limit_val_batches=0",
         f"callbacks.model_checkpoint.every_n_train_steps={every}", "num_threads=1",
         # Seeds must reach data order and the random-init backbone, or a multi-seed sweep repeats one run
         # (data.seed defaults to 0; build_tiny_vlm seeds the global RNG with backbone.seed).

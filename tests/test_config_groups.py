@@ -1,4 +1,4 @@
-"""The config groups policy/, optim/, rollout/ and the settings that follow one another (issue 21):
+"""The config groups vla_policy/, optim/, rollout/ and the settings that follow one another (issue 21):
 LoRA follows policy.finetune, every data config's K follows the action head, the evaluation after
 training follows the data's benchmark, and the LIBERO LeRobot preset reads LIBERO's keys."""
 
@@ -146,7 +146,7 @@ def test_training_on_data_of_no_benchmark_skips_the_evaluation(libero_named, tmp
     cfg = train_cfg("data=lerobot_libero", f"data.root={libero_named}", "data.benchmark=null", "data.batch_size=4",
                     "data.num_workers=0", "data.val_num_workers=0", "data.image_size=16", "backbone.pretrained=false",
                     "trainer.max_steps=1", "policy.num_action_queries=8", f"paths.output_dir={tmp_path}",
-                    "callbacks.vqa_retention=null", "logger=none", "num_threads=1")
+                    "callbacks.vqa_retention=null", "callbacks.head_warmup.steps=0", "logger=none", "num_threads=1")
     assert cfg.eval_at_end is True and cfg.eval.benchmark is None
     with caplog.at_level(logging.INFO, logger="anchoralign.training.train_policy"):
         m = run_main(cfg)

@@ -279,7 +279,7 @@ def test_two_arm_two_seed_paper_grid_end_to_end(tmp_path: Path, grid_dataset: Pa
     args = ["train.py", "-m", "+sweep=paper", "+experiment=bc_baseline,anchor_align", "seed=0,1",
             f"hydra.sweep.dir={sweep}", f"data.root={grid_dataset}", "data.collect=null", "data.batch_size=2",
             "data.num_workers=0", "data.val_num_workers=0", "backbone.pretrained=false", "logger=none",
-            "callbacks.progress_bar=null", "trainer.max_steps=4", "trainer.limit_val_batches=0",
+            "callbacks.progress_bar=null", "callbacks.head_warmup.steps=0", "trainer.max_steps=4", "trainer.limit_val_batches=0",
             "callbacks.model_checkpoint.every_n_train_steps=2", "num_threads=1", "data.seed=${seed}",
             "++backbone.seed=${seed}", "callbacks.vqa_retention.every_n_steps=2",
             f"callbacks.vqa_retention.scorer_kwargs.corpus={vqa}", "callbacks.vqa_retention.scorer_kwargs.max_items=8",

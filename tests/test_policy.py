@@ -10,8 +10,8 @@ from omegaconf import OmegaConf
 from anchoralign.data.schema import Batch
 from anchoralign.evaluation.policy_api import RolloutPolicy
 from anchoralign.models.heads import BridgeAttentionHead, FlowMatchingDiTHead, OFTMLPHead
-from anchoralign.models.policy import VLAPolicy, build_policy, load_rollout_policy
-from anchoralign.models.rollout import PolicyLoadError, VLARolloutPolicy
+from anchoralign.models.policy import VLAPolicy, build_policy
+from anchoralign.models.rollout import PolicyLoadError, VLARolloutPolicy, load_rollout_policy
 from anchoralign.training.export import export_policy
 from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
 

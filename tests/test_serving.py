@@ -194,7 +194,7 @@ def test_eval_through_the_server_matches_in_process(server, export, conf_dir, tm
     runs = {}
     for name, arg in (("local", f"ckpt={export}"), ("served", f"policy={url}")):
         with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
-            cfg = compose(config_name="eval", overrides=["progress=false", "benchmark=tabletop", "episodes=2",
+            cfg = compose(config_name="eval", overrides=["progress=false", "benchmark=tabletop", "episodes=2", "workers=1",
                                                          "max_steps=24", "videos_per_cell=0", "tensorboard=false", arg])
         with open_dict(cfg):
             cfg.out_dir = str(tmp_path / name)

@@ -101,7 +101,7 @@ class CollectSummary:
 
 
 def default_out(kind: str) -> Path:
-    from anchoralign.data.datamodule import default_data_dir
+    from anchoralign.paths import default_data_dir
 
     return default_data_dir() / ("tabletop" if kind == "demos" else "vqa")
 

@@ -33,7 +33,7 @@ from anchoralign.data.episodes import EpisodeSource
 from anchoralign.data.normalize import NormStats
 from anchoralign.data.schema import Batch, Sample, collate
 from anchoralign.data.transforms import ImageAugment
-from anchoralign.paths import default_data_dir  # noqa: F401 - also the name data/collect.py imports from here
+from anchoralign.paths import default_data_dir
 
 log = logging.getLogger(__name__)
 

@@ -3,7 +3,7 @@
 `ckpt=expert`: the env's scripted expert (an upper bound: it reads the true scene, so it shows
 which axes the world itself makes hard). `ckpt=random`: uniform random actions (a floor).
 `ckpt=PATH`: a Lightning checkpoint or an exported policy folder, through
-`anchoralign.models.policy.load_rollout_policy`.
+`anchoralign.models.rollout.load_rollout_policy`.
 
 A factory is called once per worker with that worker's env: `factory(env) -> RolloutPolicy`.
 """
@@ -80,10 +80,10 @@ class CheckpointFactory:
 
     def __call__(self, env: Any) -> RolloutPolicy:
         try:
-            from anchoralign.models.policy import load_rollout_policy
+            from anchoralign.models.rollout import load_rollout_policy
         except ImportError as e:  # pragma: no cover - depends on the models package
             raise CheckpointError(
-                f"cannot load {self.path}: anchoralign.models.policy.load_rollout_policy is unavailable ({e})"
+                f"cannot load {self.path}: anchoralign.models.rollout.load_rollout_policy is unavailable ({e})"
             ) from e
         try:
             policy = load_rollout_policy(self.path, device=self.device)

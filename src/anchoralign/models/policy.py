@@ -206,7 +206,7 @@ class VLAPolicy(nn.Module):
         return self.align_head(h_pre, self.backbone.lm_head)
 
 
-# --- building from a composed config, loading for rollouts --------------------------------------
+# --- building from a composed config (loading for rollouts: models/rollout.py) ------------------
 
 def build_policy(cfg) -> VLAPolicy:
     """The policy of a composed run config (`backbone`, `action_head`, `policy` nodes)."""
@@ -216,9 +216,3 @@ def build_policy(cfg) -> VLAPolicy:
     head = instantiate(cfg.action_head)
     return VLAPolicy(backbone, head, **dict(cfg.get("policy") or {}))
 
-
-def load_rollout_policy(path, device: str = "cpu", replan_every: int | None = None, **kw):
-    """A `RolloutPolicy` from a Lightning `.ckpt` or an `export/` folder (see models/rollout.py)."""
-    from anchoralign.models.rollout import load_rollout_policy as _load
-
-    return _load(path, device=device, replan_every=replan_every, **kw)

@@ -3,7 +3,7 @@
 The layout, its typed specs and the one loader live in `anchoralign.models.artefact` (the models
 floor, so evaluation, analysis and the server read it without importing training);
 `anchoralign.models.artefact.load_policy(export_dir)` loads it back, and
-`anchoralign.models.policy.load_rollout_policy(export_dir)` wraps it for env rollouts.
+`anchoralign.models.rollout.load_rollout_policy(export_dir)` wraps it for env rollouts.
 """
 
 from __future__ import annotations
