@@ -83,6 +83,8 @@ def main(argv=None) -> None:
     policy.eval()
     ns = dm.norm_stats
     tr, tr0 = per_dim_l1(policy, train, ns)
+    if val is None:
+        raise SystemExit("the dataset has no validation episodes (data.val_fraction=0): nothing to report")
     va, va0 = per_dim_l1(policy, val, ns)
     dims = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
     print(f"\ncache {t_cache:.0f} s ({len(train)} + {len(val)} frames), head {t_head:.0f} s ({args.steps} steps x {args.batch})")
