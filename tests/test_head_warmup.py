@@ -74,8 +74,10 @@ def test_warmup_skips_resumed_runs_and_checks_its_settings():
     trainer = SimpleNamespace(ckpt_path="last.ckpt", global_step=0, datamodule=None)
     cb.on_fit_start(trainer, None)  # a resumed run: nothing to do, nothing touched
     assert cb.result == {}
+    fresh = SimpleNamespace(ckpt_path=None, global_step=0, datamodule=None)
+    HeadWarmup(steps=10).on_fit_start(fresh, SimpleNamespace())  # VLM pretraining: no policy, nothing to do
     with pytest.raises(ValueError, match="needs the run's DataModule"):
-        HeadWarmup(steps=10).on_fit_start(SimpleNamespace(ckpt_path=None, global_step=0, datamodule=None), None)
+        HeadWarmup(steps=10).on_fit_start(fresh, SimpleNamespace(policy=None))
     with pytest.raises(ValueError, match="steps must be >= 0"):
         HeadWarmupConfig(steps=-1)
     with pytest.raises(ValueError, match="min_lr_ratio in"):
