@@ -85,8 +85,9 @@ export = export_policy(policy, Path("export"), cfg, stats, {"cameras": ["front",
 print(f"exported {export} in {time.perf_counter() - t:.1f}s")
 
 def run_eval(name, target):
+    # workers=1: this script comes from stdin, which spawned rollout workers cannot re-import
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        ecfg = compose(config_name="eval", overrides=["progress=false", "benchmark=tabletop", "episodes=2", "max_steps=24",
+        ecfg = compose(config_name="eval", overrides=["progress=false", "benchmark=tabletop", "episodes=2", "max_steps=24", "workers=1",
                                                        "videos_per_cell=0", "tensorboard=false", target])
     with open_dict(ecfg):
         ecfg.out_dir = str(Path(name).resolve())
