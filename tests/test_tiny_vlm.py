@@ -192,7 +192,7 @@ def test_pretraining_stages_schedule_the_lm_after_the_towers():
 
 def test_frozen_stems_are_computed_once_per_batch_for_student_and_anchor():
     """Under LoRA the convs are frozen: the anchor teacher's tower pass reuses the student's stem
-    maps of the same images (a third of a 128 px step), and gets the same hidden states as a
+    maps of the same images (half of the stems' ~22 % of a 128 px step), and gets the same hidden states as a
     recomputation; new images, a changed stem weight or trainable stems recompute."""
     from anchoralign.models.backbones.factory import finish
     from anchoralign.models.backbones.tiny import build_tiny_vlm

@@ -70,10 +70,6 @@ def _direction_label(chunk: np.ndarray, policy: Any) -> int | None:
     return None if v < 0 else v
 
 
-def _json_safe(d: dict) -> dict:
-    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in d.items()}
-
-
 def _frame(obs) -> np.ndarray:
     ims = [obs.images[k] for k in ("front", "wrist") if k in obs.images] or list(obs.images.values())
     return np.concatenate(ims, axis=1)
@@ -118,7 +114,7 @@ def run_episode(env: Any, policy: Any, spec: EpisodeSpec, cfg: RolloutConfig) ->
         rec = EpisodeRecord(
             spec.suite, spec.axis, spec.level, spec.episode, spec.seed, bool(success), steps, instruction,
             None, dict(getattr(env, "params", {})), float(np.mean(matches)) if matches else None,
-            time.perf_counter() - t0, progress=_json_safe(getattr(env, "progress", None) or {}),
+            time.perf_counter() - t0, progress=dict(getattr(env, "progress", None) or {}),
         )
     except Exception as e:  # one bad episode must not end the evaluation
         err = f"{type(e).__name__}: {e}"

@@ -24,7 +24,6 @@ L_action; nothing else moves. A resumed run skips it: its checkpoint already hol
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass
 
@@ -35,6 +34,7 @@ from torch.utils.data import DataLoader
 
 from anchoralign.data.schema import collate
 from anchoralign.models.heads.base import HeadContext
+from anchoralign.training.module import OptimConfig, lr_schedule
 
 log = logging.getLogger(__name__)
 
@@ -90,29 +90,21 @@ def cache_contexts(policy, loader, desc: str = "cache", progress: bool = True) -
 
     was_training = policy.training
     policy.eval()
-    raws, masks, qs, ps, acts, pads = [], [], [], [], [], []
+    parts = []
     try:
         for b in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
             _, ctx, _ = policy.encode(b.images, b.instructions, b.proprio)
-            r = torch.stack(ctx.raw_states, 1).half()
-            raws.append(r)
-            masks.append(torch.ones(r.shape[0], r.shape[2], dtype=torch.bool) if ctx.raw_mask is None else ctx.raw_mask)
-            qs.append(torch.stack(ctx.query_states, 1).half())
-            ps.append(b.proprio)
-            acts.append(b.actions)
-            pads.append(b.action_is_pad)
+            parts.append(CachedContexts(torch.stack(ctx.raw_states, 1).half(), ctx.raw_mask,
+                                        torch.stack(ctx.query_states, 1).half(), b.proprio, b.actions, b.action_is_pad))
     finally:
         policy.train(was_training)
-    if not raws:
+    if not parts:
         raise ValueError(f"{desc}: the loader yielded no frames to cache")
-    n = max(r.shape[2] for r in raws)  # vision_text: prompts differ in length
-    raw = torch.cat([nn.functional.pad(r, (0, 0, 0, n - r.shape[2])) for r in raws])
-    mask = torch.cat([nn.functional.pad(m, (0, n - m.shape[1]), value=False) for m in masks])
-    return CachedContexts(raw, None if bool(mask.all()) else mask, torch.cat(qs), torch.cat(ps), torch.cat(acts),
-                          torch.cat(pads))
+    return concat(parts)
 
 
 def concat(parts: list[CachedContexts]) -> CachedContexts:
+    """One cache from several; raw positions padded to the longest (vision_text: prompts differ in length)."""
     if len(parts) == 1:
         return parts[0]
     n = max(p.raw.shape[2] for p in parts)
@@ -153,8 +145,8 @@ def fit_head(policy, data: CachedContexts, cfg: HeadWarmupConfig, log_fn=None, p
     params = [p for m in (policy.action_head, policy.proprio_projector) for p in m.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = int(cfg.steps)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / max(1, steps)))))
+    # finetuning's own schedule (transformers' cosine to min_lr_ratio * lr), over the warm-up's steps
+    sched = lr_schedule(opt, OptimConfig(lr=cfg.lr, schedule="cosine", min_lr_ratio=cfg.min_lr_ratio), steps)
     g = torch.Generator().manual_seed(int(cfg.seed))
     policy.action_head.train()
     policy.proprio_projector.train()

@@ -168,7 +168,8 @@ class PrismaticVisionBackbone(nn.Module):
     def _stem_maps(self, pixels: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """Both stems' maps of `pixels`. Under LoRA the convs carry no adapters and stay frozen, so the
         anchor teacher's tower pass (adapters disabled) would recompute exactly the student's stem maps
-        of the same batch, about a third of a 128 px training step on a CPU: `FrozenPassCache` keeps them."""
+        of the same batch (the stems' convolutions were ~22 % of a 128 px training step in a CPU
+        profile, student and teacher together): `FrozenPassCache` keeps them."""
         stems = (self.featurizer_stem, self.fused_featurizer_stem)
 
         def run():
