@@ -32,7 +32,7 @@ def per_dim_l1(policy, data: CachedContexts, norm_stats) -> tuple[np.ndarray, np
     with torch.no_grad():
         for s in range(0, len(data), 256):
             idx = torch.arange(s, min(s + 256, len(data)))
-            preds.append(policy.action_head.predict(data.context(idx, policy.proprio_projector)))
+            preds.append(policy.action_head.predict(data.context(idx, policy)))
     pred = torch.cat(preds).numpy()
     keep = ~data.is_pad.numpy()
     p_raw = norm_stats.unnormalize_action(pred)[keep]

@@ -25,14 +25,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from anchoralign.data.collect import EPISODE_SEED_STRIDE
+from anchoralign.data.grounding import scene_grounding
+from anchoralign.models.grounding import GROUNDING_FEATURES
 
-FEATURES = ("target_x", "target_y", "target_height", "plate_x", "plate_y")
-
-
-def scene_features(scene) -> np.ndarray:
-    """The privileged input: the target's spec position and height, the target plate's position."""
-    o, p = scene.objects[scene.target], scene.plates[scene.target_plate]
-    return np.array([o.xy[0], o.xy[1], o.height, p.xy[0], p.xy[1]], np.float32)
+# the five numbers the scripted expert reads (data/grounding.py: the locator learns the same ones)
+FEATURES = GROUNDING_FEATURES
+scene_features = scene_grounding
 
 
 @dataclass
@@ -133,16 +131,21 @@ def fit(demos: PrivilegedDemos, chunk_size: int = 8, steps: int = 4000, batch_si
 class PrivilegedBCPolicy:
     """A RolloutPolicy that reads the privileged features from its env's current scene."""
 
-    def __init__(self, model: PrivilegedMLP, env):
+    def __init__(self, model: PrivilegedMLP, env, noise_cm: float = 0.0, seed: int = 0):
         self.model, self.env = model, env
         self.chunk_size = model.chunk_size
+        self.noise_cm, self.rng = float(noise_cm), np.random.default_rng(seed)
+        self.offset = np.zeros(len(FEATURES), np.float32)
 
     def reset(self) -> None:
-        pass
+        # a perception module's error: one fixed offset of the target's and the plate's x/y per episode
+        self.offset = np.zeros(len(FEATURES), np.float32)
+        if self.noise_cm:
+            self.offset[[0, 1, 3, 4]] = self.rng.normal(0.0, self.noise_cm / 100 / np.sqrt(2), 4)
 
     @torch.no_grad()
     def act_chunk(self, obs) -> np.ndarray:
-        x = np.concatenate([np.asarray(obs.proprio, np.float32), scene_features(self.env.scene)])
+        x = np.concatenate([np.asarray(obs.proprio, np.float32), scene_features(self.env.scene) + self.offset])
         return self.model(torch.from_numpy(x)[None])[0].numpy()
 
 
@@ -154,16 +157,17 @@ class PrivilegedBCFactory:
     in_dim: int
     chunk_size: int
     name: str = "privileged_bc"
+    noise_cm: float = 0.0
 
     def __call__(self, env) -> PrivilegedBCPolicy:
         model = PrivilegedMLP(self.in_dim, self.chunk_size)
         model.load_state_dict(self.state)
-        return PrivilegedBCPolicy(model.eval(), env)
+        return PrivilegedBCPolicy(model.eval(), env, self.noise_cm, seed=0)
 
 
-def factory_for(model: PrivilegedMLP) -> PrivilegedBCFactory:
+def factory_for(model: PrivilegedMLP, noise_cm: float = 0.0) -> PrivilegedBCFactory:
     return PrivilegedBCFactory({k: v.clone() for k, v in model.state_dict().items()}, int(model.mean.numel()),
-                               model.chunk_size)
+                               model.chunk_size, noise_cm=noise_cm)
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -177,6 +181,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--replan-every", type=int, default=None, help="default: execute each chunk open-loop")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise-cm", default="0",
+                    help="comma-separated perception errors to test: a fixed per-episode offset of the target's and "
+                         "the plate's x/y with this RMS length (cm); each is rolled out with the largest demo count's MLP")
     args = ap.parse_args(argv)
     counts = sorted({int(c) for c in args.demos.split(",")})
     if counts[0] < 1:
@@ -194,11 +201,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows.append({"demos": n, "frames": int((demos.episode < n).sum()), "train_l1": l1,
                      "success": float(res.summary["pooled"]), "episodes": args.episodes,
                      "wall_s": time.perf_counter() - t0})
+    noises = sorted({float(x) for x in args.noise_cm.split(",")} - {0.0})
+    for cm in noises:
+        res = evaluate(factory_for(model, cm), "tabletop", episodes=args.episodes, workers=args.workers,
+                       replan_every=args.replan_every, progress=True, checkpoint_name=f"privileged_bc_{n}_noise{cm:g}",
+                       measure_alignment=False)
+        rows.append({"demos": n, "noise_cm": cm, "frames": rows[-1]["frames"], "train_l1": l1,
+                     "success": float(res.summary["pooled"]), "episodes": args.episodes})
     replan = f"replan every {args.replan_every}" if args.replan_every else f"open-loop chunks of {args.chunk_size}"
     print(f"\nprivileged BC on tabletop ({args.episodes} episodes, {replan}, {args.steps} steps)")
-    print("| demos | frames | train L1 | success |\n|---:|---:|---:|---:|")
+    print("| demos | perception error (cm) | frames | train L1 | success |\n|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['demos']} | {r['frames']} | {r['train_l1']:.4f} | {r['success']:.0%} |")
+        print(f"| {r['demos']} | {r.get('noise_cm', 0):g} | {r['frames']} | {r['train_l1']:.4f} | {r['success']:.0%} |")
     return rows
 
 

@@ -50,7 +50,7 @@ def test_train_and_eval_share_the_rollout_group():
     assert (e.episodes, e.workers, e.replan_every) == (5, 3, 4)
     c = train_cfg("optim.lr=1e-3", "policy.raw_features=vision_text")
     assert c.optim.lr == 1e-3 and c.policy.raw_features == "vision_text"
-    assert set(c.policy) == {"num_action_queries", "finetune", "raw_features", "use_proprio"}  # VLAPolicy's kwargs
+    assert set(c.policy) == {"num_action_queries", "finetune", "raw_features", "use_proprio", "locator"}  # VLAPolicy's kwargs
 
 
 @pytest.mark.parametrize("backbone", ["tiny_vlm", "prismatic_qwen25_0_5b", "qwen25_vl_3b", "qwen25_0_5b_shape"])

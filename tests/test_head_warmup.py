@@ -51,7 +51,7 @@ def test_cached_context_gives_the_heads_own_prediction(policy):
     policy.eval()
     with torch.no_grad():
         direct = policy.predict_actions(b.images, b.instructions, b.proprio)
-        cached = policy.action_head.predict(cache.context(torch.arange(4, 8), policy.proprio_projector))
+        cached = policy.action_head.predict(cache.context(torch.arange(4, 8), policy))
     torch.testing.assert_close(cached, direct, atol=2e-2, rtol=0)  # fp16 storage
     both = concat([cache, cache_contexts(policy, data[:1], progress=False)])
     assert len(both) == 16 and torch.equal(both.actions[12:], data[0].actions)
@@ -91,12 +91,18 @@ def test_train_py_warms_the_head_up_before_finetuning(dataset, tmp_path):
     from test_train import composed, read_scalars, small
 
     cfg = composed(small(dataset, tmp_path, ["callbacks.head_warmup.steps=20", "callbacks.head_warmup.batch_size=8",
-                                             "callbacks.head_warmup.cache_batch_size=4"]))
+                                             "callbacks.head_warmup.cache_batch_size=4",
+                                             "callbacks.head_warmup.locator_scenes=6",
+                                             "callbacks.head_warmup.locator_steps=100",
+                                             "callbacks.head_warmup.locator_batch_size=4"]))
     m = run_main(cfg)
     assert m["global_step"] == 3
     scalars = read_scalars(tmp_path / "tb")
     assert len(scalars["warmup/loss_action"]) == 1 and scalars["warmup/val_loss_action"][0] > 0
     assert "train/loss_action" in scalars
+    # the default policy has a target locator: it learnt from rendered scenes first, one held out
+    assert len(scalars["warmup/loss_locator"]) == 1
+    assert 0 < scalars["warmup/locator_heldout_target_xy_cm"][0] < 100
 
 
 from test_train import dataset  # noqa: E402,F401  (the synthetic LeRobot dataset fixture)

@@ -259,6 +259,25 @@ def test_finished_run_detection(tmp_path: Path) -> None:
         finished_metrics(tmp_path, {**cfg, "trainer": {"max_steps": 6}})
 
 
+def test_digest_verdicts_of_nested_keys() -> None:
+    """The head warm-up trains weights though it is a callback; the data's benchmark only says where to
+    evaluate; the LoRA table is read through backbone.lora.enabled."""
+    cfg = {"seed": 0, "data": {"root": "d", "benchmark": "tabletop"}, "backbone": {"lora": {"enabled": True}},
+           "callbacks": {"progress": {"refresh": 1}, "head_warmup": {"steps": 2500}}}
+    d0 = config_digests(cfg)
+
+    def with_(**kw):
+        return config_digests({**cfg, **kw})
+    warm = with_(callbacks={"progress": {"refresh": 1}, "head_warmup": {"steps": 100}})
+    assert warm["train"] != d0["train"] and warm["full"] != d0["full"]
+    bar = with_(callbacks={"progress": {"refresh": 5}, "head_warmup": {"steps": 2500}})
+    assert bar["train"] == d0["train"] and bar["full"] != d0["full"]
+    bench = with_(data={"root": "d", "benchmark": None})
+    assert bench["train"] == d0["train"] and bench["full"] != d0["full"]
+    assert with_(data={"root": "e", "benchmark": "tabletop"})["train"] != d0["train"]
+    assert with_(lora_for_finetune={"lora": True, "full": False}) == d0
+
+
 # ----------------------------------------------------------------------------- slow: end to end
 @pytest.fixture(scope="module")
 def grid_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:

@@ -34,3 +34,21 @@ def test_demos_use_the_default_collection_seeds_and_the_mlp_fits_them():
     obs = type("Obs", (), {"proprio": d.proprio[0]})()
     chunk = policy.act_chunk(obs)
     assert chunk.shape == (8, 7) and np.isfinite(chunk).all()
+
+
+def test_perception_noise_is_one_offset_per_episode_of_the_given_size():
+    """`--noise-cm`: the target's and the plate's x/y move by one draw per episode (RMS length = noise)."""
+    from experiments.privileged_bc import PrivilegedMLP
+
+    model = PrivilegedMLP(8 + len(FEATURES), 4)
+    env = type("Env", (), {"scene": sample_scene(0, split="train", n_objects=(3, 4), n_plates=1)})()
+    policy = factory_for(model, noise_cm=2.0)(env)
+    offsets = []
+    for _ in range(400):
+        policy.reset()
+        offsets.append(policy.offset.copy())
+    o = np.stack(offsets)
+    assert np.all(o[:, [2]] == 0)  # the height is not perturbed
+    rms_cm = np.sqrt((o[:, :2] ** 2).sum(1).mean()) * 100
+    assert 1.8 < rms_cm < 2.2, rms_cm
+    assert np.all(factory_for(model)(env).offset == 0)

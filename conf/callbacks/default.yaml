@@ -36,3 +36,10 @@ head_warmup:                    # LP-FT: the new action head first trains on cac
   augmented_views: 0            # extra cached passes through the train augmentation
   cache_batch_size: 32          # frames per backbone pass while caching
   seed: ${oc.select:seed,0}
+  # the policy's target locator (policy.locator): rendered scenes, ~28 ms each to render + ~22 ms to
+  # cache here; its held-out error is logged as warmup/locator_heldout_*_cm
+  locator_scenes: 3000
+  locator_steps: 3000
+  locator_batch_size: 64
+  locator_lr: 1.0e-3
+  locator_robot_noise: [0.02, 0.15]   # joint noise range (rad): wider than the episodes' 0.02, for the wrist view

@@ -20,9 +20,14 @@ val_fraction: 0.1          # split by episode, seeded
 seed: ${oc.select:seed,0}  # follows the run's seed (split and shuffling)
 image_size: null           # null keeps the dataset's (128 as collected)
 norm_stats: compute        # compute | stats_json | PATH to a NormStats JSON
-augment:                   # VLA-Adapter's; train split only. `data.augment=null` disables.
+augment:                   # VLA-Adapter's, less its random crop; train split only. `data.augment=null` disables.
   _target_: anchoralign.data.transforms.ImageAugment
-  crop_area: 0.9
+  # No random crop here (VLA-Adapter: 0.9): a crop shifts where the table appears in the frame, by up
+  # to ~3 cm at 128 px, and the policy's target locator (policy.locator) reads table positions from
+  # where things appear, as it learnt them on whole frames (experiments/README.md, "grounding_probe":
+  # warmed on centre crops, the frozen arm succeeded 7/30; the same warm-up + 300 LoRA steps on
+  # random crops, 0/30 at the same seeds).
+  crop_area: 1.0
   brightness: 0.2
   contrast: [0.8, 1.2]
   saturation: [0.8, 1.2]

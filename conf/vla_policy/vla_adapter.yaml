@@ -6,3 +6,10 @@ num_action_queries: 16  # appended learned queries (VLA-Adapter: 64 on Qwen2.5-0
 finetune: lora          # lora | full | frozen; backbone.lora.enabled follows it (train.yaml: lora_for_finetune)
 raw_features: vision    # raw VLM states the Bridge Attention reads: vision | vision_text
 use_proprio: true
+# The target locator (models/grounding.py): where the instructed object and the plate are, learnt
+# from rendered tabletop scenes in the head warm-up (callbacks.head_warmup.locator_*) and read by the
+# head beside the proprio. It reads stop-gradient states, so no arm's backbone trains through it.
+# Tabletop worlds only: `policy.locator=null` for data of another world (LIBERO, your own).
+locator:
+  token_layer: 0        # the first decoder layer's vision states (the last layer's pointed 3-4x worse, measured)
+  width: 64

@@ -31,6 +31,7 @@ from anchoralign.data.schema import ACTION_DIM, PROPRIO_DIM, Batch
 from anchoralign.models.action_tokens import ActionTokenRows
 from anchoralign.models.align_head import AlignHead
 from anchoralign.models.backbones.base import BackboneOutput, VLMBackbone
+from anchoralign.models.grounding import GROUNDING_FEATURES, LocatorConfig, TargetLocator, instruction_code
 from anchoralign.models.heads.base import ActionHead, HeadContext, HeadLoss
 
 FINETUNE_MODES = ("lora", "full", "frozen")
@@ -63,6 +64,7 @@ class VLAPolicy(nn.Module):
         use_proprio: bool = True,
         insulate_action_head: bool = False,
         action_tokens: int = 0,
+        locator: dict | None = None,
     ):
         super().__init__()
         if finetune not in FINETUNE_MODES:
@@ -85,6 +87,12 @@ class VLAPolicy(nn.Module):
         if int(action_tokens) < 0:
             raise ValueError(f"policy.action_tokens must be >= 0 (0: no FAST rows), got {action_tokens}")
         self.action_token_rows = ActionTokenRows(int(action_tokens), backbone.lm_head) if int(action_tokens) else None
+        # The target locator (models/grounding.py) reads stop-gradient states: it never trains the
+        # backbone, so every arm's backbone learns from the paper's losses alone.
+        self.locator = None
+        if locator is not None:
+            self.locator = TargetLocator(d, int(backbone.num_layers), LocatorConfig(**dict(locator)))
+            self.locator_projector = nn.Linear(len(GROUNDING_FEATURES), d)
         self._set_trainable()
 
     # --- construction ---------------------------------------------------------------------
@@ -167,13 +175,28 @@ class VLAPolicy(nn.Module):
         tokens, tokens_mask = out.final_hidden[:, : T - E], out.attention_mask[:, : T - E].bool()
         if self.insulate_action_head:  # KI's stop-gradient: L_action stops at the head
             raw, qs, tokens = tuple(h.detach() for h in raw), tuple(h.detach() for h in qs), tokens.detach()
-        p = self.proprio_projector(proprio.to(out.final_hidden.dtype)).unsqueeze(1)
-        if not self.use_proprio:
-            p = torch.zeros_like(p)
+        g = None if self.locator is None else self.locator.read(
+            tuple(h.detach() for h in raw), self.instruction_code(out), raw_mask)
         ctx = HeadContext(raw_states=raw, raw_mask=raw_mask, query_states=qs, tokens=tokens,
-                          tokens_mask=tokens_mask, proprio=p)
+                          tokens_mask=tokens_mask, proprio=self.proprio_token(proprio.to(out.final_hidden.dtype), g),
+                          grounding=g)
         h_pre = out.final_hidden[torch.arange(B, device=images.device), out.last_text_index]
         return out, ctx, h_pre
+
+    @staticmethod
+    def instruction_code(out: BackboneOutput) -> torch.Tensor:
+        """[B, d] what the locator reads of the instruction (models/grounding.py), detached."""
+        return instruction_code(out.inputs_embeds.detach(), out.text_mask)
+
+    def proprio_token(self, proprio: torch.Tensor, grounding: torch.Tensor | None = None) -> torch.Tensor:
+        """[B, 1, d]: the projected proprio, plus the projected locator answer (detached: L_action
+        does not move the locator, which learns where things are from its own labels)."""
+        p = self.proprio_projector(proprio).unsqueeze(1)
+        if not self.use_proprio:
+            p = torch.zeros_like(p)
+        if grounding is not None:
+            p = p + self.locator_projector(grounding.detach().to(p.dtype)).unsqueeze(1)
+        return p
 
     def forward(self, batch: Batch, action_token_inputs: torch.Tensor | None = None) -> PolicyOutput:
         """`action_token_inputs` [B, E] FAST ids (teacher forcing: the chunk's tokens but the last); their

@@ -29,11 +29,16 @@ from omegaconf import DictConfig, OmegaConf
 METRICS_FILE = "metrics.json"
 
 # Keys that never change a run's results: where files go, whether/what to resume, thread and
-# worker counts, progress bars and loggers.
-_NEVER = ("paths", "ckpt_path", "auto_resume", "skip_if_done", "num_threads", "logger")
+# worker counts, progress bars and loggers. `lora_for_finetune` is read only through
+# `backbone.lora.enabled`, whose resolved value is in the digest.
+_NEVER = ("paths", "ckpt_path", "auto_resume", "skip_if_done", "num_threads", "logger", "lora_for_finetune")
 # Keys that change only what is measured after training, not the weights.
 _AFTER_TRAINING = ("eval_at_end", "eval", "after_train", "tags", "callbacks")
 _NESTED_NEVER = (("eval", "workers"), ("eval", "progress"), ("data", "num_workers"), ("data", "val_num_workers"))
+# Nested keys that move a whole key's verdict: `data.benchmark` names only where the run is
+# evaluated; the head warm-up (a callback) trains the head before the first step.
+_NESTED_AFTER_TRAINING = (("data", "benchmark"),)
+_NESTED_TRAINING = (("callbacks", "head_warmup"),)
 
 
 def _container(cfg: DictConfig | Mapping[str, Any]) -> dict[str, Any]:
@@ -55,8 +60,14 @@ def config_digests(cfg: DictConfig | Mapping[str, Any]) -> dict[str, str]:
         if isinstance(d.get(outer), dict):
             d[outer] = {k: v for k, v in d[outer].items() if k != inner}
     full = _digest(d)
-    train = _digest({k: v for k, v in d.items() if k not in _AFTER_TRAINING})
-    return {"train": train, "full": full}
+    train = {k: v for k, v in d.items() if k not in _AFTER_TRAINING}
+    for outer, inner in _NESTED_AFTER_TRAINING:
+        if isinstance(train.get(outer), dict):
+            train[outer] = {k: v for k, v in train[outer].items() if k != inner}
+    for outer, inner in _NESTED_TRAINING:
+        if isinstance(d.get(outer), dict) and inner in d[outer]:
+            train[f"{outer}.{inner}"] = d[outer][inner]
+    return {"train": _digest(train), "full": full}
 
 
 class RunDirConflict(RuntimeError):

@@ -19,6 +19,12 @@ their current values, the backbone in eval mode, no graph), as fp16 per-layer ra
 states, with `augmented_views` extra passes through the DataModule's train-split augmentation.
 It trains the action head and the proprio projector (what reads the cache) with AdamW on
 L_action; nothing else moves. A resumed run skips it: its checkpoint already holds the warmed head.
+
+A policy with a target locator (`policy.locator`, models/grounding.py) first gets its locator:
+`locator_scenes` tabletop scenes are rendered (data/grounding.py), cached the same way, and the
+locator learns the simulator's target and plate positions from them (`locator_steps`; a tenth of the
+scenes held out for the logged error in cm). Its answers on the demo frames are then cached too, so
+the action head warms up reading them as it will read them in rollouts.
 """
 
 from __future__ import annotations
@@ -49,6 +55,12 @@ class HeadWarmupConfig:
     augmented_views: int = 0  # extra cached passes over the train frames through the train augmentation
     cache_batch_size: int = 32
     seed: int = 0
+    # the target locator's scenes (only for a policy with policy.locator; data/grounding.py)
+    locator_scenes: int = 3000
+    locator_steps: int = 3000
+    locator_batch_size: int = 64
+    locator_lr: float = 1.0e-3
+    locator_robot_noise: tuple[float, float] = (0.02, 0.15)
 
     def __post_init__(self):
         if int(self.steps) < 0 or int(self.batch_size) < 1 or int(self.cache_batch_size) < 1:
@@ -69,18 +81,20 @@ class CachedContexts:
     proprio: torch.Tensor  # [N, 8] normalised
     actions: torch.Tensor  # [N, K, 7] normalised
     is_pad: torch.Tensor  # [N, K] bool
+    grounding: torch.Tensor | None = None  # [N, 5] the policy's locator's answers (set by `locate`)
+    instruction: torch.Tensor | None = None  # [N, d] fp16 the locator's instruction code (policies with a locator)
 
     def __len__(self) -> int:
         return int(self.raw.shape[0])
 
-    def context(self, idx: torch.Tensor, proprio_projector: nn.Module, use_proprio: bool = True) -> HeadContext:
+    def context(self, idx: torch.Tensor, policy) -> HeadContext:
+        """The HeadContext `policy.encode` gave these frames, with the policy's current proprio projector."""
         raw, q = self.raw[idx].float(), self.queries[idx].float()
-        p = proprio_projector(self.proprio[idx]).unsqueeze(1)
-        if not use_proprio:  # as VLAPolicy.encode
-            p = torch.zeros_like(p)
+        g = None if self.grounding is None else self.grounding[idx]
         return HeadContext(raw_states=tuple(raw.unbind(1)), raw_mask=None if self.raw_mask is None else self.raw_mask[idx],
                            query_states=tuple(q.unbind(1)), tokens=raw[:, 0, :1],
-                           tokens_mask=torch.ones(len(idx), 1, dtype=torch.bool), proprio=p)
+                           tokens_mask=torch.ones(len(idx), 1, dtype=torch.bool),
+                           proprio=policy.proprio_token(self.proprio[idx], g), grounding=g)
 
 
 @torch.no_grad()
@@ -93,9 +107,11 @@ def cache_contexts(policy, loader, desc: str = "cache", progress: bool = True) -
     parts = []
     try:
         for b in tqdm(loader, desc=desc, unit="batch", disable=not progress, leave=False):
-            _, ctx, _ = policy.encode(b.images, b.instructions, b.proprio)
+            out, ctx, _ = policy.encode(b.images, b.instructions, b.proprio)
+            code = policy.instruction_code(out).half() if getattr(policy, "locator", None) is not None else None
             parts.append(CachedContexts(torch.stack(ctx.raw_states, 1).half(), ctx.raw_mask,
-                                        torch.stack(ctx.query_states, 1).half(), b.proprio, b.actions, b.action_is_pad))
+                                        torch.stack(ctx.query_states, 1).half(), b.proprio, b.actions, b.action_is_pad,
+                                        instruction=code))
     finally:
         policy.train(was_training)
     if not parts:
@@ -117,7 +133,9 @@ def concat(parts: list[CachedContexts]) -> CachedContexts:
     return CachedContexts(torch.cat([nn.functional.pad(p.raw, (0, 0, 0, n - p.raw.shape[2])) for p in parts]),
                           None if bool(m.all()) else m, torch.cat([p.queries for p in parts]),
                           torch.cat([p.proprio for p in parts]), torch.cat([p.actions for p in parts]),
-                          torch.cat([p.is_pad for p in parts]))
+                          torch.cat([p.is_pad for p in parts]),
+                          instruction=None if any(p.instruction is None for p in parts) else
+                          torch.cat([p.instruction for p in parts]))
 
 
 def head_l1(policy, data: CachedContexts, batch: int = 256) -> float:
@@ -130,8 +148,7 @@ def head_l1(policy, data: CachedContexts, batch: int = 256) -> float:
         with torch.no_grad():
             for s in range(0, len(data), batch):
                 idx = torch.arange(s, min(s + batch, len(data)))
-                loss = head.loss(data.context(idx, policy.proprio_projector, policy.use_proprio),
-                                 data.actions[idx], data.is_pad[idx]).loss
+                loss = head.loss(data.context(idx, policy), data.actions[idx], data.is_pad[idx]).loss
                 tot, n = tot + float(loss) * len(idx), n + len(idx)
     finally:
         head.train(was)
@@ -142,7 +159,10 @@ def fit_head(policy, data: CachedContexts, cfg: HeadWarmupConfig, log_fn=None, p
     """Train the action head + proprio projector on cached contexts; returns the loss every 100 steps."""
     from tqdm.auto import tqdm
 
-    params = [p for m in (policy.action_head, policy.proprio_projector) for p in m.parameters() if p.requires_grad]
+    heads = [policy.action_head, policy.proprio_projector]
+    if getattr(policy, "locator", None) is not None:
+        heads.append(policy.locator_projector)
+    params = [p for m in heads for p in m.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = int(cfg.steps)
     # finetuning's own schedule (transformers' cosine to min_lr_ratio * lr), over the warm-up's steps
@@ -154,8 +174,7 @@ def fit_head(policy, data: CachedContexts, cfg: HeadWarmupConfig, log_fn=None, p
     bar = tqdm(range(steps), desc="head warm-up", unit="step", disable=not progress)
     for step in bar:
         idx = torch.randint(0, len(data), (int(cfg.batch_size),), generator=g)
-        loss = policy.action_head.loss(data.context(idx, policy.proprio_projector, policy.use_proprio),
-                                       data.actions[idx], data.is_pad[idx]).loss
+        loss = policy.action_head.loss(data.context(idx, policy), data.actions[idx], data.is_pad[idx]).loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(params, 1.0)
@@ -169,6 +188,66 @@ def fit_head(policy, data: CachedContexts, cfg: HeadWarmupConfig, log_fn=None, p
             if log_fn is not None:
                 log_fn({"warmup/loss_action": curve[-1], "warmup/lr": sched.get_last_lr()[0]}, step + 1)
     return curve
+
+
+@torch.no_grad()
+def locate(policy, data: CachedContexts, batch: int = 256) -> torch.Tensor:
+    """[N, 5] the policy's locator's answers for cached frames (scaled units, models/grounding.py)."""
+    loc = policy.locator
+    was = loc.training
+    loc.eval()
+    try:
+        out = [loc.read(data.raw[s:s + batch].float().unbind(1), data.instruction[s:s + batch],
+                        None if data.raw_mask is None else data.raw_mask[s:s + batch])
+               for s in range(0, len(data), batch)]
+    finally:
+        loc.train(was)
+    return torch.cat(out)
+
+
+def fit_locator(policy, scenes: CachedContexts, targets_m: torch.Tensor, cfg: HeadWarmupConfig, log_fn=None,
+                progress: bool = True) -> dict[str, float]:
+    """Train `policy.locator` on cached rendered scenes (targets in world metres); the last tenth is held
+    out. Returns the held-out errors in cm (models.grounding.locator_errors_cm) and the final loss."""
+    from tqdm.auto import tqdm
+
+    from anchoralign.models.grounding import locator_errors_cm, locator_loss
+
+    n = len(scenes)
+    n_fit = n - max(1, n // 10) if n >= 2 else n
+    loc = policy.locator
+    params = [p for p in loc.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.locator_lr, weight_decay=cfg.weight_decay)
+    steps = int(cfg.locator_steps)
+    sched = lr_schedule(opt, OptimConfig(lr=cfg.locator_lr, schedule="cosine", min_lr_ratio=cfg.min_lr_ratio), steps)
+    g = torch.Generator().manual_seed(int(cfg.seed))
+    loc.train()
+    window, last = [], float("nan")
+    bar = tqdm(range(steps), desc="locator warm-up", unit="step", disable=not progress)
+    for step in bar:
+        idx = torch.randint(0, n_fit, (int(cfg.locator_batch_size),), generator=g)
+        pred = loc.read(scenes.raw[idx].float().unbind(1), scenes.instruction[idx],
+                        None if scenes.raw_mask is None else scenes.raw_mask[idx])
+        loss = locator_loss(pred, targets_m[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        window.append(float(loss.detach()))
+        if (step + 1) % 100 == 0 or step + 1 == steps:
+            last = sum(window) / len(window)
+            window = []
+            bar.set_postfix(loss=f"{last:.4f}")
+            if log_fn is not None:
+                log_fn({"warmup/loss_locator": last}, step + 1)
+    held = torch.arange(n_fit, n)
+    errors = locator_errors_cm(locate(policy, CachedContexts(scenes.raw[held], None if scenes.raw_mask is None else
+                                                             scenes.raw_mask[held], scenes.queries[held],
+                                                             scenes.proprio[held], scenes.actions[held],
+                                                             scenes.is_pad[held], instruction=scenes.instruction[held])),
+                               targets_m[held])
+    return {**errors, "loss": last}
 
 
 class EvalViewCollate:
@@ -215,6 +294,19 @@ def cache_datamodule(policy, datamodule, cfg: HeadWarmupConfig, progress: bool =
     return concat(parts), val
 
 
+def cache_scenes(policy, datamodule, cfg: HeadWarmupConfig, progress: bool = True) -> tuple[CachedContexts, torch.Tensor]:
+    """Render `locator_scenes` tabletop scenes as the rollout sees them and cache them; (cache, targets in metres)."""
+    from anchoralign.data.grounding import render_scenes
+
+    sample = datamodule.train_set[0]
+    aug = getattr(datamodule, "augment", None)
+    scenes = render_scenes(int(cfg.locator_scenes), datamodule.norm_stats, int(sample.actions.shape[0]),
+                           cameras=tuple(datamodule.source.camera_names), image_size=int(sample.images.shape[-1]),
+                           seed=int(cfg.seed), robot_noise=tuple(cfg.locator_robot_noise), progress=progress)
+    loader = DataLoader(scenes, batch_size=int(cfg.cache_batch_size), collate_fn=EvalViewCollate(getattr(aug, "crop_area", None)))
+    return cache_contexts(policy, loader, "cache locator scenes", progress), torch.from_numpy(scenes.grounding)
+
+
 class HeadWarmup(pl.Callback):
     """Runs the warm-up at the start of `fit` (not when resuming); logs `warmup/*`."""
 
@@ -241,14 +333,42 @@ class HeadWarmup(pl.Callback):
             if logger is not None:
                 logger.log_metrics(metrics, step=step)
 
+        if getattr(policy, "locator", None) is not None:
+            self.result.update(self._warm_locator(policy, dm, log_fn, trainer.is_global_zero))
+            train.grounding = locate(policy, train)
+            if val is not None:
+                val.grounding = locate(policy, val)
+        t1 = time.perf_counter()
         before_val = head_l1(policy, val) if val is not None else float("nan")
         curve = fit_head(policy, train, self.cfg, log_fn, progress=trainer.is_global_zero)
-        self.result = {"frames": len(train), "cache_s": round(t_cache, 1), "train_s": round(time.perf_counter() - t0 - t_cache, 1),
+        self.result.update({"frames": len(train), "cache_s": round(t_cache, 1), "train_s": round(time.perf_counter() - t1, 1),
                        "loss_action_final": curve[-1] if curve else float("nan"),
                        "val_loss_action_before": before_val,
-                       "val_loss_action_after": head_l1(policy, val) if val is not None else float("nan")}
+                       "val_loss_action_after": head_l1(policy, val) if val is not None else float("nan")})
         log_fn({"warmup/val_loss_action": self.result["val_loss_action_after"]}, int(self.cfg.steps))
         log.info("head warm-up: %d cached frames in %.0f s, %d steps in %.0f s; train L_action %.4f, val %.4f -> %.4f",
                  len(train), t_cache, self.cfg.steps, self.result["train_s"], self.result["loss_action_final"],
                  before_val, self.result["val_loss_action_after"])
         pl_module.train()
+
+    def _warm_locator(self, policy, dm, log_fn, progress: bool) -> dict[str, float]:
+        """Render, cache and fit the locator's scenes (module docstring); its held-out errors, logged."""
+        if not self.cfg.locator_scenes:
+            log.info("head_warmup: locator_scenes=0, the policy's locator keeps its initial weights")
+            return {}
+        world = getattr(dm, "benchmark", None)
+        if world not in ("tabletop", "tabletop_pro", "tabletop_plus", "tabletop_semantic"):
+            raise ValueError(f"policy.locator learns from rendered tabletop scenes, but this data comes from "
+                             f"{world!r} (data.benchmark): set policy.locator=null for data of another world")
+        t0 = time.perf_counter()
+        scenes, targets = cache_scenes(policy, dm, self.cfg, progress)
+        t_cache = time.perf_counter() - t0
+        res = fit_locator(policy, scenes, targets, self.cfg, log_fn, progress)
+        out = {"locator_scenes": len(scenes), "locator_cache_s": round(t_cache, 1),
+               "locator_train_s": round(time.perf_counter() - t0 - t_cache, 1),
+               **{f"locator_heldout_{k}": v for k, v in res.items()}}
+        log_fn({f"warmup/locator_heldout_{k}": v for k, v in res.items() if k != "loss"}, int(self.cfg.locator_steps))
+        log.info("locator warm-up: %d scenes rendered + cached in %.0f s, %d steps in %.0f s; held-out target %.2f cm, "
+                 "plate %.2f cm", len(scenes), t_cache, self.cfg.locator_steps, out["locator_train_s"],
+                 res["target_xy_cm"], res["plate_xy_cm"])
+        return out

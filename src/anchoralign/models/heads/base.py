@@ -23,6 +23,9 @@ class HeadContext:
     tokens: torch.Tensor  # [B, T, d] final-norm states of the whole sequence
     tokens_mask: torch.Tensor  # [B, T] bool, True on non-padding positions
     proprio: torch.Tensor  # [B, 1, d] output of the policy's proprio projector
+    # [B, 5] the policy's target locator's answer (models/grounding.py), None without one; the
+    # head reads it through `proprio` (added there), this copy is for its loss and logs
+    grounding: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:

@@ -1,0 +1,101 @@
+"""The target locator: where the instructed object and the plate are, read from the VLM's states.
+
+Why it exists (docs/design.md §6.9): BC handed the true target and plate positions succeeds 80 %
+on `tabletop` from the 100 embedded demos, and loses most of that when the positions are off by a
+few centimetres (`experiments/privileged_bc.py --noise-cm`). A head that must find the target from
+those same 100 demos sees ~90 layouts, and learns them by heart (`experiments/grounding_probe.py`:
+a readout of the frozen VLM's states trained on the demo frames is 14 cm off on held-out episodes,
+the error of guessing the table's middle). Layouts without demos cost a reset of the simulator, and
+the simulator knows where everything is; so the locator learns *where* from thousands of rendered
+scenes (the head warm-up renders them, training/head_warmup.py), and the action head reads its
+answer beside the proprio, as the privileged controller reads the true positions.
+
+How it reads (a pointing readout, not a regression over the whole image): every vision token scores
+how well it matches a code made from the instruction (the mean of the prompt's token embeddings, the
+LM's own input), and predicts its own object's table position; the target is the score-weighted mean
+of those positions, the plate likewise with an instruction-free score. Nothing in it can name a
+layout, so what it learns holds for unseen ones (`experiments/grounding_probe.py`: 2.6-2.8 cm on
+held-out rendered scenes from 2,700 training scenes; a readout by attention pooling learnt the
+layouts instead). The code reads the instruction alone on purpose: made from the action queries'
+states, which have also seen the image, it sometimes learnt the layouts again (3.6 cm in one run,
+11 cm in another with another initialisation).
+
+Units: GROUNDING_FEATURES in world metres times GROUNDING_SCALE (decimetres: the table spans about
+±0.3 m, heights 3-8 cm), so the regression targets are of order one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+GROUNDING_FEATURES = ("target_x", "target_y", "target_height", "plate_x", "plate_y")
+GROUNDING_SCALE = 10.0
+
+
+@dataclass(frozen=True)
+class LocatorConfig:
+    token_layer: int = 0  # decoder layer whose vision states are pointed at (0: the first; towers' features, barely mixed)
+    width: int = 64
+
+    def __post_init__(self):
+        if int(self.width) < 1:
+            raise ValueError(f"policy.locator.width must be >= 1, got {self.width}")
+
+
+def instruction_code(inputs_embeds: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
+    """[B, d] the mean input embedding of the prompt's text tokens: the instruction, and nothing of the image."""
+    m = text_mask.to(inputs_embeds.dtype).unsqueeze(-1)
+    return (inputs_embeds * m).sum(1) / m.sum(1).clamp_min(1.0)
+
+
+class TargetLocator(nn.Module):
+    """(vision states [B, N, d], instruction code [B, d]) -> [B, 5] GROUNDING_FEATURES (scaled)."""
+
+    def __init__(self, hidden_size: int, num_layers: int, cfg: LocatorConfig):
+        super().__init__()
+        v = int(cfg.token_layer)
+        if not -num_layers <= v < num_layers:
+            raise ValueError(f"policy.locator.token_layer={v} is not a decoder layer of this backbone "
+                             f"({num_layers} layers: 0..{num_layers - 1}, or negative from the end)")
+        self.cfg = cfg
+        d, w = int(hidden_size), int(cfg.width)
+        self.norm = nn.LayerNorm(d)
+        self.key = nn.Linear(d, w)
+        # no LayerNorm on the code's input: the mean embedding's scale and offset carry the words
+        # (a LayerNorm there cost 2.8 -> 11 cm held out, measured on action-query states)
+        self.code = nn.Sequential(nn.Linear(d, w), nn.GELU(), nn.Linear(w, w))
+        self.plate_score = nn.Linear(d, 1)
+        self.position = nn.Sequential(nn.Linear(d, w), nn.GELU(), nn.Linear(w, 2))
+        self.height = nn.Sequential(nn.Linear(d, w), nn.GELU(), nn.Linear(w, 1))
+
+    def forward(self, vision: torch.Tensor, instruction: torch.Tensor, vision_mask: torch.Tensor | None = None) -> torch.Tensor:
+        v = self.norm(vision.float())
+        c = instruction.float()
+        score = torch.einsum("bnw,bw->bn", self.key(v), self.code(c)) / self.key.out_features ** 0.5
+        plate = self.plate_score(v)[..., 0]
+        if vision_mask is not None:
+            score = score.masked_fill(~vision_mask, float("-inf"))
+            plate = plate.masked_fill(~vision_mask, float("-inf"))
+        pos = self.position(v)  # [B, N, 2]: the table x/y of the object this token shows
+        target = torch.einsum("bn,bnk->bk", score.softmax(-1), pos)
+        plate_xy = torch.einsum("bn,bnk->bk", plate.softmax(-1), pos)
+        return torch.cat([target, self.height(c), plate_xy], dim=1)
+
+    def read(self, raw_states, instruction: torch.Tensor, raw_mask=None) -> torch.Tensor:
+        """From per-layer vision states (a HeadContext's tuple, or a cache's [N, L, ...] stack unbound on dim 1)."""
+        return self.forward(raw_states[self.cfg.token_layer], instruction, raw_mask)
+
+
+def locator_loss(pred: torch.Tensor, target_m: torch.Tensor) -> torch.Tensor:
+    """Smooth L1 (beta 0.1 in scaled units = 1 cm) against targets in world metres."""
+    return nn.functional.smooth_l1_loss(pred, target_m.to(pred.dtype) * GROUNDING_SCALE, beta=0.1)
+
+
+def locator_errors_cm(pred: torch.Tensor, target_m: torch.Tensor) -> dict[str, float]:
+    """Mean distance of the target's and the plate's x/y, and mean height error, in centimetres."""
+    e = (pred.detach().float() / GROUNDING_SCALE - target_m.float()) * 100
+    return {"target_xy_cm": float(e[:, :2].norm(dim=1).mean()), "target_height_cm": float(e[:, 2].abs().mean()),
+            "plate_xy_cm": float(e[:, 3:].norm(dim=1).mean())}

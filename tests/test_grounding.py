@@ -1,0 +1,119 @@
+"""The target locator (models/grounding.py) and its rendered scenes (data/grounding.py)."""
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from anchoralign.models.grounding import GROUNDING_SCALE, LocatorConfig, TargetLocator, locator_errors_cm, locator_loss
+from anchoralign.training.head_warmup import CachedContexts, HeadWarmupConfig, fit_locator, locate
+
+
+def synthetic_scenes(n: int, seed: int, d: int = 16, tokens: int = 12):
+    """Tokens that say what they show (one of 4 colours x 3 shapes, or the plate) and where (x, y in
+    metres); the instruction code carries the instructed colour and shape. Only pointing answers it."""
+    g = torch.Generator().manual_seed(seed)
+    raw = torch.randn(n, 1, tokens, d, generator=g) * 0.05
+    code = torch.zeros(n, d)
+    y = torch.zeros(n, 5)
+    for i in range(n):
+        xy = (torch.rand(4, 2, generator=g) - 0.5) * 0.4
+        kinds = torch.randperm(12, generator=g)[:3]
+        slots = torch.randperm(tokens, generator=g)[:4]
+        for j in range(3):  # three objects, the first is the target
+            c, s = int(kinds[j]) // 3, int(kinds[j]) % 3
+            raw[i, 0, slots[j], c] += 1
+            raw[i, 0, slots[j], 4 + s] += 1
+            raw[i, 0, slots[j], 8:10] += xy[j] * 5
+        raw[i, 0, slots[3], 10] += 1  # the plate
+        raw[i, 0, slots[3], 8:10] += xy[3] * 5
+        c, s = int(kinds[0]) // 3, int(kinds[0]) % 3
+        code[i, c] = 1
+        code[i, 4 + s] = 1
+        y[i] = torch.tensor([xy[0, 0], xy[0, 1], 0.05 + 0.01 * s, xy[3, 0], xy[3, 1]])
+    return CachedContexts(raw.half(), None, torch.zeros(n, 1, 2, d).half(), torch.zeros(n, 8), torch.zeros(n, 2, 7),
+                          torch.ones(n, 2, dtype=torch.bool), instruction=code.half()), y
+
+
+class _Policy(torch.nn.Module):
+    def __init__(self, d=16):
+        super().__init__()
+        self.locator = TargetLocator(d, 1, LocatorConfig(width=32))
+
+
+def test_locator_learns_to_point_and_holds_on_unseen_layouts():
+    torch.manual_seed(0)
+    scenes, y = synthetic_scenes(660, seed=0)
+    policy = _Policy()
+    before = locator_errors_cm(locate(policy, scenes), y)
+    res = fit_locator(policy, scenes, y, HeadWarmupConfig(steps=1, locator_steps=800, locator_batch_size=32,
+                                                          locator_lr=3e-3), progress=False)
+    # the held-out tenth was never fitted: unseen layouts; a guess of the middle is ~10 cm off
+    assert before["target_xy_cm"] > 8
+    assert res["target_xy_cm"] < 3.0 and res["plate_xy_cm"] < 3.0, res
+    assert res["target_height_cm"] < 0.5, res
+    fresh, y2 = synthetic_scenes(100, seed=1)
+    assert locator_errors_cm(locate(policy, fresh), y2)["target_xy_cm"] < 3.5
+
+
+def test_locator_units_and_layer_checks():
+    pred = torch.tensor([[0.1, 0.2, 0.05, -0.1, 0.0]]) * GROUNDING_SCALE
+    truth = torch.tensor([[0.1, 0.23, 0.06, -0.1, 0.04]])
+    e = locator_errors_cm(pred, truth)
+    assert e == pytest.approx({"target_xy_cm": 3.0, "target_height_cm": 1.0, "plate_xy_cm": 4.0}, abs=1e-4)
+    assert float(locator_loss(pred, truth)) > 0 and float(locator_loss(truth * GROUNDING_SCALE, truth)) == 0
+    with pytest.raises(ValueError, match="token_layer=4 is not a decoder layer"):
+        TargetLocator(16, 4, LocatorConfig(token_layer=4))
+
+
+def test_the_locator_trains_neither_the_backbone_nor_through_the_action_loss():
+    """It reads stop-gradient states, and the head reads its answer detached: L_action moves neither."""
+    from anchoralign.data.schema import Batch
+    from anchoralign.models.policy import build_policy
+
+    cfg = OmegaConf.create({
+        "backbone": {"_target_": "anchoralign.models.backbones.factory.tiny_vlm", "pretrained": False, "num_cameras": 2,
+                     "lora": {"enabled": True, "r": 4, "alpha": 8}},
+        "action_head": {"_target_": "anchoralign.models.heads.BridgeAttentionHead", "_partial_": True, "chunk_size": 4},
+        "policy": {"num_action_queries": 4, "finetune": "lora", "locator": {"token_layer": 0}}})
+    torch.manual_seed(0)
+    policy = build_policy(cfg)
+    b = Batch(images=torch.rand(2, 2, 3, 64, 64), instructions=["pick up the red mug"] * 2, proprio=torch.randn(2, 8),
+              actions=torch.rand(2, 4, 7), action_is_pad=torch.zeros(2, 4, dtype=torch.bool),
+              episode_index=torch.zeros(2, dtype=torch.long), frame_index=torch.arange(2))
+    out = policy(b)
+    assert out.head_context.grounding.shape == (2, 5)
+    # the code is the instruction alone: other images, the same code
+    b2 = Batch(**{**b.__dict__, "images": torch.rand(2, 2, 3, 64, 64)})
+    torch.testing.assert_close(policy.instruction_code(policy.backbone(b2.images, b2.instructions)),
+                               policy.instruction_code(out.backbone))
+    out.action.loss.backward()
+    assert all(p.grad is None for p in policy.locator.parameters())
+    assert policy.locator_projector.weight.grad is not None  # the head does read the answer
+    policy.zero_grad(set_to_none=True)
+    out = policy(b)
+    locator_loss(out.head_context.grounding, torch.zeros(2, 5)).backward()
+    lora = [p for n, p in policy.backbone.named_parameters() if "lora_" in n]
+    assert lora and all(p.grad is None for p in lora)
+    assert policy.action_queries.grad is None
+    assert any(p.grad is not None for p in policy.locator.parameters())
+
+
+@pytest.mark.mujoco
+def test_rendered_scenes_carry_the_worlds_positions():
+    from anchoralign.data.grounding import render_scenes, scene_grounding
+    from anchoralign.data.normalize import NormStats
+    from anchoralign.sim.tabletop.scene import sample_scene
+
+    import numpy as np
+
+    ns = NormStats(-np.ones(7), np.ones(7), -np.ones(8), np.ones(8))
+    scenes = render_scenes(2, ns, chunk_size=3, image_size=32, seed=5, progress=False)
+    assert len(scenes) == 2 and scenes.grounding.shape == (2, 5)
+    s = scenes[1]
+    assert s.images.shape == (2, 3, 32, 32) and s.action_is_pad.all() and s.actions.shape == (3, 7)
+    assert "pick up the" in s.instruction
+    np.testing.assert_allclose(s.proprio.numpy(), ns.normalize_proprio(scenes.proprio[1]), atol=1e-6)
+    # the label is the scene's own target: redraw the scene from the recorded seed
+    from anchoralign.data.grounding import SCENE_SEED_BASE
+    again = sample_scene(SCENE_SEED_BASE + 5 * 100_003 + 1, robot_noise=0.05)
+    np.testing.assert_allclose(scenes.grounding[1], scene_grounding(again), atol=1e-6)
