@@ -145,7 +145,8 @@ def test_hydra_configs_instantiate(ds, conf_dir, group):
     assert isinstance(dm, AnchorAlignDataModule)
     dm.prepare_data()  # a dataset is present: nothing to collect
     dm.setup("fit")
-    assert isinstance(dm.augment, ImageAugment) and dm.augment.crop_area == 0.9
+    # VLA-Adapter's random crop, except on the tabletop data, where the target locator reads positions
+    assert isinstance(dm.augment, ImageAugment) and dm.augment.crop_area == {"lerobot": 0.9, "tabletop": 1.0}[group]
     b = next(iter(dm.train_dataloader()))
     assert b.images.shape[1:] == (2, 3, 16, 16) and b.actions.shape[1:] == (8, 7)
 

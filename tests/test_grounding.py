@@ -45,8 +45,11 @@ def test_locator_learns_to_point_and_holds_on_unseen_layouts():
     scenes, y = synthetic_scenes(660, seed=0)
     policy = _Policy()
     before = locator_errors_cm(locate(policy, scenes), y)
+    for p in policy.locator.parameters():
+        p.requires_grad_(False)  # as VLAPolicy leaves it
     res = fit_locator(policy, scenes, y, HeadWarmupConfig(steps=1, locator_steps=800, locator_batch_size=32,
                                                           locator_lr=3e-3), progress=False)
+    assert not any(p.requires_grad for p in policy.locator.parameters())  # frozen again after the fit
     # the held-out tenth was never fitted: unseen layouts; a guess of the middle is ~10 cm off
     assert before["target_xy_cm"] > 8
     assert res["target_xy_cm"] < 3.0 and res["plate_xy_cm"] < 3.0, res
@@ -89,7 +92,12 @@ def test_the_locator_trains_neither_the_backbone_nor_through_the_action_loss():
     out.action.loss.backward()
     assert all(p.grad is None for p in policy.locator.parameters())
     assert policy.locator_projector.weight.grad is not None  # the head does read the answer
+    # it trains only inside the warm-up's fit_locator, which unfreezes it there
+    assert not any(p.requires_grad for p in policy.locator.parameters())
+    assert all(p.requires_grad for p in policy.locator_projector.parameters())
     policy.zero_grad(set_to_none=True)
+    for p in policy.locator.parameters():
+        p.requires_grad_(True)
     out = policy(b)
     locator_loss(out.head_context.grounding, torch.zeros(2, 5)).backward()
     lora = [p for n, p in policy.backbone.named_parameters() if "lora_" in n]

@@ -26,7 +26,7 @@ augment:                   # VLA-Adapter's, less its random crop; train split on
   # to ~3 cm at 128 px, and the policy's target locator (policy.locator) reads table positions from
   # where things appear, as it learnt them on whole frames (experiments/README.md, "grounding_probe":
   # warmed on centre crops, the frozen arm succeeded 7/30; the same warm-up + 300 LoRA steps on
-  # random crops, 0/30 at the same seeds).
+  # random crops, 2/30 at the same seeds).
   crop_area: 1.0
   brightness: 0.2
   contrast: [0.8, 1.2]

@@ -121,6 +121,11 @@ class VLAPolicy(nn.Module):
         # In every arm the LM head is the frozen pretrained one (L_align reads through it).
         for p in bb.lm_head.parameters():
             p.requires_grad_(False)
+        # The locator learns only in the head warm-up, from rendered scenes (training/head_warmup.py
+        # enables it there); in finetuning nothing would give it a gradient.
+        if self.locator is not None:
+            for p in self.locator.parameters():
+                p.requires_grad_(False)
 
     @property
     def chunk_size(self) -> int:

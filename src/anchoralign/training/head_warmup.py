@@ -209,14 +209,25 @@ def fit_locator(policy, scenes: CachedContexts, targets_m: torch.Tensor, cfg: He
                 progress: bool = True) -> dict[str, float]:
     """Train `policy.locator` on cached rendered scenes (targets in world metres); the last tenth is held
     out. Returns the held-out errors in cm (models.grounding.locator_errors_cm) and the final loss."""
+    n = len(scenes)
+    n_fit = n - max(1, n // 10) if n >= 2 else n
+    loc = policy.locator
+    params = list(loc.parameters())  # frozen outside this fit (VLAPolicy._set_trainable)
+    for p in params:
+        p.requires_grad_(True)
+    try:
+        return _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, progress)
+    finally:
+        for p in params:
+            p.requires_grad_(False)
+
+
+def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, progress) -> dict[str, float]:
     from tqdm.auto import tqdm
 
     from anchoralign.models.grounding import locator_errors_cm, locator_loss
 
     n = len(scenes)
-    n_fit = n - max(1, n // 10) if n >= 2 else n
-    loc = policy.locator
-    params = [p for p in loc.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.locator_lr, weight_decay=cfg.weight_decay)
     steps = int(cfg.locator_steps)
     sched = lr_schedule(opt, OptimConfig(lr=cfg.locator_lr, schedule="cosine", min_lr_ratio=cfg.min_lr_ratio), steps)
