@@ -352,10 +352,11 @@ class HeadWarmup(pl.Callback):
         t1 = time.perf_counter()
         before_val = head_l1(policy, val) if val is not None else float("nan")
         curve = fit_head(policy, train, self.cfg, log_fn, progress=trainer.is_global_zero)
-        self.result.update({"frames": len(train), "cache_s": round(t_cache, 1), "train_s": round(time.perf_counter() - t1, 1),
-                       "loss_action_final": curve[-1] if curve else float("nan"),
-                       "val_loss_action_before": before_val,
-                       "val_loss_action_after": head_l1(policy, val) if val is not None else float("nan")})
+        self.result.update({"frames": len(train), "cache_s": round(t_cache, 1),
+                            "train_s": round(time.perf_counter() - t1, 1),
+                            "loss_action_final": curve[-1] if curve else float("nan"),
+                            "val_loss_action_before": before_val,
+                            "val_loss_action_after": head_l1(policy, val) if val is not None else float("nan")})
         log_fn({"warmup/val_loss_action": self.result["val_loss_action_after"]}, int(self.cfg.steps))
         log.info("head warm-up: %d cached frames in %.0f s, %d steps in %.0f s; train L_action %.4f, val %.4f -> %.4f",
                  len(train), t_cache, self.cfg.steps, self.result["train_s"], self.result["loss_action_final"],
