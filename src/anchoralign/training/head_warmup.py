@@ -87,6 +87,12 @@ class CachedContexts:
     def __len__(self) -> int:
         return int(self.raw.shape[0])
 
+    def locator_inputs(self, idx, layer: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(vision states of decoder layer `layer` as float, instruction codes, mask) of frames `idx`: what
+        TargetLocator.forward reads; only that layer leaves fp16."""
+        return (self.raw[idx, layer].float(), self.instruction[idx],
+                None if self.raw_mask is None else self.raw_mask[idx])
+
     def context(self, idx: torch.Tensor, policy) -> HeadContext:
         """The HeadContext `policy.encode` gave these frames, with the policy's current proprio projector."""
         raw, q = self.raw[idx].float(), self.queries[idx].float()
@@ -191,15 +197,14 @@ def fit_head(policy, data: CachedContexts, cfg: HeadWarmupConfig, log_fn=None, p
 
 
 @torch.no_grad()
-def locate(policy, data: CachedContexts, batch: int = 256) -> torch.Tensor:
-    """[N, 5] the policy's locator's answers for cached frames (scaled units, models/grounding.py)."""
+def locate(policy, data: CachedContexts, batch: int = 256, idx: torch.Tensor | None = None) -> torch.Tensor:
+    """[N, 5] the policy's locator's answers for cached frames (all, or `idx`; scaled units, models/grounding.py)."""
     loc = policy.locator
+    idx = torch.arange(len(data)) if idx is None else idx
     was = loc.training
     loc.eval()
     try:
-        out = [loc.read(data.raw[s:s + batch].float().unbind(1), data.instruction[s:s + batch],
-                        None if data.raw_mask is None else data.raw_mask[s:s + batch])
-               for s in range(0, len(data), batch)]
+        out = [loc(*data.locator_inputs(idx[s:s + batch], loc.cfg.token_layer)) for s in range(0, len(idx), batch)]
     finally:
         loc.train(was)
     return torch.cat(out)
@@ -237,8 +242,7 @@ def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, pro
     bar = tqdm(range(steps), desc="locator warm-up", unit="step", disable=not progress)
     for step in bar:
         idx = torch.randint(0, n_fit, (int(cfg.locator_batch_size),), generator=g)
-        pred = loc.read(scenes.raw[idx].float().unbind(1), scenes.instruction[idx],
-                        None if scenes.raw_mask is None else scenes.raw_mask[idx])
+        pred = loc(*scenes.locator_inputs(idx, loc.cfg.token_layer))
         loss = locator_loss(pred, targets_m[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -253,11 +257,7 @@ def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, pro
             if log_fn is not None:
                 log_fn({"warmup/loss_locator": last}, step + 1)
     held = torch.arange(n_fit, n)
-    errors = locator_errors_cm(locate(policy, CachedContexts(scenes.raw[held], None if scenes.raw_mask is None else
-                                                             scenes.raw_mask[held], scenes.queries[held],
-                                                             scenes.proprio[held], scenes.actions[held],
-                                                             scenes.is_pad[held], instruction=scenes.instruction[held])),
-                               targets_m[held])
+    errors = locator_errors_cm(locate(policy, scenes, idx=held), targets_m[held])
     return {**errors, "loss": last}
 
 
