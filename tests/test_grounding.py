@@ -4,7 +4,8 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from anchoralign.models.grounding import GROUNDING_SCALE, LocatorConfig, TargetLocator, locator_errors_cm, locator_loss
+from anchoralign.models.grounding import (GROUNDING_SCALE, LocatorConfig, TargetLocator, first_frame_table,
+                                          locator_errors_cm, locator_loss, per_episode)
 from anchoralign.training.head_warmup import CachedContexts, HeadWarmupConfig, fit_locator, locate
 
 
@@ -68,6 +69,73 @@ def test_locator_units_and_layer_checks():
         TargetLocator(16, 4, LocatorConfig(token_layer=4))
 
 
+def test_camera_pointing_reads_only_that_cameras_tokens():
+    torch.manual_seed(0)
+    loc = TargetLocator(16, 1, LocatorConfig(width=8, camera=1), num_cameras=2)
+    v, code = torch.randn(3, 12, 16), torch.randn(3, 16)
+    out = loc(v, code)
+    other = v.clone()
+    other[:, :6] = torch.randn(3, 6, 16)  # camera 0's tokens: not read
+    torch.testing.assert_close(loc(other, code), out)
+    moved = v.clone()
+    moved[:, 6:] = torch.randn(3, 6, 16)  # camera 1's: read
+    assert (loc(moved, code) - out).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="11 vision tokens, not a multiple of the 2 cameras"):
+        loc(torch.randn(1, 11, 16), code[:1])
+    with pytest.raises(ValueError, match="camera=2 but the backbone has 2 camera"):
+        TargetLocator(16, 1, LocatorConfig(camera=2), num_cameras=2)
+    with pytest.raises(ValueError, match="read_at must be one of"):
+        LocatorConfig(read_at="sometimes")
+
+
+def test_first_frame_table_gives_every_frame_its_episodes_first_answer():
+    episode, frame = torch.tensor([3, 3, 3, 0, 0]), torch.tensor([0, 1, 2, 1, 0])
+    answers = torch.arange(25.0).view(5, 5)
+    table = first_frame_table(episode, frame, answers)
+    assert table.shape == (4, 5) and table[1:3].isnan().all()
+    torch.testing.assert_close(per_episode(table, torch.tensor([0, 3, 3])), answers[[4, 0, 0]])
+    with pytest.raises(KeyError, match=r"episodes \[1, 7\]"):
+        per_episode(table, torch.tensor([1, 0, 7]))
+
+
+def _located_policy(read_at: str):
+    from anchoralign.models.policy import build_policy
+
+    cfg = OmegaConf.create({
+        "backbone": {"_target_": "anchoralign.models.backbones.factory.tiny_vlm", "pretrained": False, "num_cameras": 2,
+                     "lora": {"enabled": False}},
+        "action_head": {"_target_": "anchoralign.models.heads.BridgeAttentionHead", "_partial_": True, "chunk_size": 4},
+        "policy": {"num_action_queries": 4, "finetune": "frozen", "locator": {"read_at": read_at}}})
+    torch.manual_seed(0)
+    return build_policy(cfg).eval()
+
+
+def test_rollouts_act_on_the_episodes_first_reading():
+    """read_at=first: the locator reads an episode's first observation and the policy keeps acting on
+    it until reset(); read_at=every reads each observation."""
+    import numpy as np
+
+    from _policy_inputs import Obs, stats
+    from anchoralign.models.rollout import VLARolloutPolicy
+
+    meta = {"cameras": ["front", "wrist"], "image_size": 64}
+    r = VLARolloutPolicy(_located_policy("first"), stats(), meta)
+    r.reset()
+    r.act_chunk(Obs(0))
+    first = r.episode_grounding.clone()
+    latched = r.act_chunk(Obs(1))
+    torch.testing.assert_close(r.episode_grounding, first)
+    r.reset()
+    fresh = r.act_chunk(Obs(1))
+    assert (r.episode_grounding - first).abs().max() > 1e-4
+    assert np.abs(latched - fresh).max() > 1e-5  # the head acts on the reading it is given
+    every = VLARolloutPolicy(_located_policy("every"), stats(), meta)
+    every.reset()
+    every.act_chunk(Obs(0))
+    np.testing.assert_allclose(every.act_chunk(Obs(1)), fresh, atol=1e-5)
+    assert every.episode_grounding is None
+
+
 def test_the_locator_trains_neither_the_backbone_nor_through_the_action_loss():
     """It reads stop-gradient states, and the head reads its answer detached: L_action moves neither."""
     from anchoralign.data.schema import Batch
@@ -125,3 +193,22 @@ def test_rendered_scenes_carry_the_worlds_positions():
     from anchoralign.data.grounding import SCENE_SEED_BASE
     again = sample_scene(SCENE_SEED_BASE + 5 * 100_003 + 1, robot_noise=0.05)
     np.testing.assert_allclose(scenes.grounding[1], scene_grounding(again), atol=1e-6)
+
+
+def test_locator_reads_experiment_scores_its_variants():
+    """experiments/locator_reads.py fits the product locator per variant and scores it by phase."""
+    from experiments.locator_reads import PHASES, Variant, run_variant
+
+    fit, y = synthetic_scenes(500, seed=0)
+    val, yv = synthetic_scenes(60, seed=1)
+    d = {"scenes": {"raw": fit.raw, "code": fit.instruction, "y": y},
+         "val": {"raw": val.raw, "code": val.instruction, "y": yv, "phase": torch.linspace(0, 0.99, 60)},
+         "num_cameras": 1, "hidden": 16}
+    r = run_variant(d, Variant.parse("front:400:600:32"), heldout=100)
+    assert set(r) == {"fit_s", "held-out scenes", *(p[0] for p in PHASES)}
+    assert r["held-out scenes"]["mean"] < 5 and r["val first fifth"]["median"] < 5  # it learnt to point
+    assert 0 <= r["val 20-40 %"]["over_8cm"] <= 100
+    with pytest.raises(ValueError, match="camera:scenes:steps"):
+        Variant.parse("wrist:10:10")
+    with pytest.raises(ValueError, match="only 400 are not held out"):
+        run_variant(d, Variant("all", 450, 10), heldout=100)

@@ -103,6 +103,12 @@ def test_train_py_warms_the_head_up_before_finetuning(dataset, tmp_path):
     # the default policy has a target locator: it learnt from rendered scenes first, one held out
     assert len(scalars["warmup/loss_locator"]) == 1
     assert 0 < scalars["warmup/locator_heldout_target_xy_cm"][0] < 100
+    # it reads each episode's first frame (policy.locator.read_at=first): one answer per episode, kept
+    # in the checkpoint for a resumed run (which skips the warm-up)
+    ckpt = torch.load(next(tmp_path.rglob("last.ckpt")), map_location="cpu", weights_only=True)
+    table = ckpt["anchoralign"]["episode_grounding"]
+    assert table.shape == (3, 5) and bool(table.isfinite().all())  # the synthetic dataset: 3 episodes
+    assert float(table[:, :2].std(0).min()) > 0  # episodes differ: not one answer broadcast
 
 
 from test_train import dataset  # noqa: E402,F401  (the synthetic LeRobot dataset fixture)

@@ -240,3 +240,36 @@ def test_serving_benchmark_runs_and_drops_nothing(export):
     assert [r["clients"] for r in rows] == [1, 2]
     assert all(r["dropped"] == 0 and r["max_abs_diff"] == 0.0 and r["throughput"] > 0 for r in rows)
     assert all(r["p99_ms"] >= r["p50_ms"] > 0 for r in rows)
+
+
+def test_a_stateful_policy_keeps_one_episode_per_connection():
+    """A policy whose locator reads the episode's first observation (read_at=first): each connection
+    has its own episode, started by its first request or by the reset key (the client's reset())."""
+    from _policy_inputs import Obs as Obs64
+    from _policy_inputs import stats as stats64
+    from anchoralign.models.rollout import VLARolloutPolicy
+    from test_grounding import _located_policy
+
+    meta = {"cameras": ["front", "wrist"], "image_size": 64}
+    ref = VLARolloutPolicy(_located_policy("first"), stats64(), meta)
+    ref.reset()
+    ref.act_chunk(Obs64(0))
+    latched = ref.act_chunk(Obs64(1))  # acting on Obs(0)'s reading
+    ref.reset()
+    fresh = ref.act_chunk(Obs64(1))
+    srv = PolicyServer(VLARolloutPolicy(_located_policy("first"), stats64(), meta), ServerConfig(port=0, max_message_bytes=LIMIT))
+    with srv.running() as url, PolicyClient(url) as a, PolicyClient(url) as b:
+        assert a.metadata["episode_state"] is True and a.metadata["reset_key"] == "anchoralign/reset"
+        a.infer(request(Obs64(0)))
+        b.infer(request(Obs64(1)))  # b's episode reads its own first observation: nothing of a's leaks
+        np.testing.assert_allclose(a.infer(request(Obs64(1)))["actions"], latched, atol=1e-6)
+        np.testing.assert_allclose(b.infer(request(Obs64(1)))["actions"], fresh, atol=1e-6)
+        np.testing.assert_allclose(a.infer(request(Obs64(1), **{"anchoralign/reset": True}))["actions"], fresh, atol=1e-6)
+        with pytest.raises(ServerError, match="anchoralign/reset must be true or false"):
+            a.infer(request(Obs64(1), **{"anchoralign/reset": 1}))
+        remote = RemoteRolloutPolicy(url)
+        remote.reset()
+        remote.act_chunk(Obs64(0))
+        np.testing.assert_allclose(remote.act_chunk(Obs64(1)), latched, atol=1e-6)
+        remote.reset()
+        np.testing.assert_allclose(remote.act_chunk(Obs64(1)), fresh, atol=1e-6)

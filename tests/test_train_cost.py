@@ -113,7 +113,10 @@ def test_flop_model_equals_torch_flop_counter_on_the_tiny_policy(tiny_arms):
     shape = F.shape_of(policy, B, prefix - policy.backbone.num_vision_tokens)
     model = F.step_flops(shape)
     holder = {}
-    fwd = _counted(lambda: holder.setdefault("out", policy(batch)))
+    # as a training step runs it: a locator read at the episode's start hands the step its answer
+    first = policy.locator is not None and policy.locator.cfg.read_at == "first"
+    g = torch.zeros(B, 5) if first else None
+    fwd = _counted(lambda: holder.setdefault("out", policy(batch, grounding=g)))
     bwd = _counted(lambda: holder["out"].action.loss.backward())
     assert fwd == pytest.approx(_no_backbone_attention(model, 0), rel=1e-9)
     assert bwd == pytest.approx(_no_backbone_attention(model, 1), rel=1e-9)
@@ -124,6 +127,18 @@ def test_flop_model_equals_torch_flop_counter_on_the_tiny_policy(tiny_arms):
     towers = teacher.input == "teacher_towers"  # the default: the teacher runs its own towers + projector
     assert t == pytest.approx(_no_backbone_attention(F.anchor_flops(shape, teacher_towers=towers), 0), rel=1e-9)
     policy.zero_grad(set_to_none=True)
+    # a locator read in every step (read_at=every), on one camera's tokens or on all
+    from dataclasses import replace
+
+    cfg = policy.locator.cfg
+    try:
+        for camera in (0, None):
+            policy.locator.cfg = replace(cfg, read_at="every", camera=camera)
+            s = F.shape_of(policy, B, prefix - policy.backbone.num_vision_tokens)
+            assert s.locator_cameras == (1 if camera == 0 else policy.backbone.num_cameras)
+            assert _counted(lambda: policy(batch)) == pytest.approx(_no_backbone_attention(F.step_flops(s), 0), rel=1e-9)
+    finally:
+        policy.locator.cfg = cfg
 
 
 def test_two_step_run_writes_the_schema(tmp_path):

@@ -13,3 +13,5 @@ use_proprio: true
 locator:
   token_layer: 0        # the first decoder layer's vision states (the last layer's pointed 3-4x worse, measured)
   width: 64
+  camera: 0             # point at the front camera's tokens (fixed to the table); null: every camera's
+  read_at: first        # read on the episode's first observation and kept (mid-episode the arm hides the target); every

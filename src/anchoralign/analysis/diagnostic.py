@@ -237,10 +237,22 @@ class PolicyFramePredictor:
             yield sel, eval_view(b, self.crop_area).to(self.device)
 
     @torch.no_grad()
+    def _episode_grounding(self, ep: int) -> torch.Tensor | None:
+        """The locator's reading of the episode's first frame, for a policy that acts on it all episode
+        (models/grounding.py, read_at: first), as in its rollouts; None otherwise."""
+        loc = getattr(self.policy, "locator", None)
+        if loc is None or loc.cfg.read_at != "first":
+            return None
+        _, b = next(self._batches(ep, np.zeros(1, np.int64)))
+        return self.policy.encode(b.images, b.instructions, b.proprio)[1].grounding
+
+    @torch.no_grad()
     def action_chunks(self, ep: int, frames: np.ndarray) -> np.ndarray:
         out = []
+        g = self._episode_grounding(ep)
         for _, b in self._batches(ep, np.asarray(frames)):
-            pred = self.policy.predict_actions(b.images, b.instructions, b.proprio)
+            pred = self.policy.predict_actions(b.images, b.instructions, b.proprio,
+                                               None if g is None else g.expand(len(b.instructions), -1))
             out.append(self.stats.unnormalize_action(pred.float().cpu().numpy()))
         return np.concatenate(out).astype(np.float64)
 

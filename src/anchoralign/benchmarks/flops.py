@@ -82,6 +82,8 @@ class StepShape:
     raw_features: str = "vision"  # the head reads the vision positions
     merge: int = 1  # projector_merge: k x k patches per LM vision token
     locator_width: int = 0  # the policy's target locator (models/grounding.py); 0: none
+    locator_cameras: int = 0  # the cameras whose vision tokens it points at in a training step; 0: it is not
+    # run per step (read_at: first: the step reads its episode's answer from a table)
 
     @property
     def patches(self) -> int:
@@ -225,10 +227,9 @@ def step_flops(s: StepShape, align_trains: bool = False) -> Flops:
         f.add("head", *linear(B * K, h.dim, h.dim, "full", in_grad=True))  # o_proj
         f.add("head", *linear(B * K, h.dim, h.dim, "full", in_grad=True))  # ffn
     f.add("head", *linear(B * K, h.dim, s.action_dim, "full", in_grad=True))  # fc2
-    if s.locator_width:
-        # The target locator: frozen in finetuning and reading stop-gradient states (forward only),
-        # except its projector into the proprio token, whose weight trains on a detached input.
-        w = s.locator_width
+    if s.locator_width and s.locator_cameras:
+        # The target locator: frozen in finetuning and reading stop-gradient states (forward only).
+        w, Nr = s.locator_width, Nr * s.locator_cameras // s.cameras
         f.add("locator", *linear(B * Nr, d.hidden, w, "frozen", in_grad=False, out_grad=False))  # key
         f.add("locator", *linear(B, d.hidden, w, "frozen", in_grad=False, out_grad=False))  # code
         f.add("locator", *linear(B, w, w, "frozen", in_grad=False, out_grad=False))
@@ -239,7 +240,8 @@ def step_flops(s: StepShape, align_trains: bool = False) -> Flops:
         f.add("locator", 2 * 2.0 * B * Nr * 2)  # the two score-weighted means of the positions
         f.add("locator", *linear(B, d.hidden, w, "frozen", in_grad=False, out_grad=False))  # height
         f.add("locator", *linear(B, w, 1, "frozen", in_grad=False, out_grad=False))
-        f.add("locator", *linear(B, 5, d.hidden, "full", in_grad=False))  # locator_projector
+    if s.locator_width:  # its projector into the proprio token, whose weight trains on a detached input
+        f.add("locator", *linear(B, 5, d.hidden, "full", in_grad=False))
     # Align head: W_proj then the frozen LM head on h_pre; logits are computed in every arm,
     # the backward only runs when L_align trains.
     f.add("align", *linear(B, d.hidden, d.hidden, "full", in_grad=grad, out_grad=align_trains))
@@ -310,6 +312,8 @@ def shape_of(policy, batch: int, text_tokens: int) -> StepShape:
         finetune=policy.finetune, lora_rank=r, proprio_dim=policy.proprio_projector[0].in_features,
         action_dim=head.action_dim, raw_features=policy.raw_features, merge=int(getattr(pc, "projector_merge", 1)),
         locator_width=0 if policy.locator is None else int(policy.locator.cfg.width),
+        locator_cameras=0 if policy.locator is None or policy.locator.cfg.read_at == "first" else
+        (bb.num_cameras if policy.locator.cfg.camera is None else 1),
     )
 
 

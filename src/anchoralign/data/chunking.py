@@ -56,6 +56,10 @@ class ChunkDataset(Dataset):
     def __len__(self) -> int:
         return len(self._ep_of)
 
+    def first_frames(self) -> np.ndarray:
+        """Dataset indices of each episode's first frame."""
+        return np.flatnonzero(self._t_of == 0)
+
     def chunk_indices(self, ep: int, t: int) -> tuple[np.ndarray, np.ndarray]:
         """(clamped step indices [K], is_pad [K]) for step t of episode ep."""
         T = self.source.episode_length(ep)

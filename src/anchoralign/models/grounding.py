@@ -35,14 +35,29 @@ GROUNDING_FEATURES = ("target_x", "target_y", "target_height", "plate_x", "plate
 GROUNDING_SCALE = 10.0
 
 
+READ_AT = ("first", "every")
+
+
 @dataclass(frozen=True)
 class LocatorConfig:
     token_layer: int = 0  # decoder layer whose vision states are pointed at (0: the first; towers' features, barely mixed)
     width: int = 64
+    # the camera whose vision tokens are pointed at (index into the backbone's cameras; null: all). The
+    # front camera is fixed to the table, so where a token sits says where its object is; the wrist
+    # camera moves with the arm, and its tokens cannot say that without the arm's pose.
+    camera: int | None = 0
+    # when the policy reads the locator: "first" = on the episode's first observation, kept for the
+    # whole episode (rollouts latch it between resets, demo frames read their episode's first frame);
+    # "every" = on every observation. Mid-episode the arm hides the target from the front camera.
+    read_at: str = "first"
 
     def __post_init__(self):
         if int(self.width) < 1:
             raise ValueError(f"policy.locator.width must be >= 1, got {self.width}")
+        if self.read_at not in READ_AT:
+            raise ValueError(f"policy.locator.read_at must be one of {READ_AT}, got {self.read_at!r}")
+        if self.camera is not None and int(self.camera) < 0:
+            raise ValueError(f"policy.locator.camera must be a camera index >= 0 or null (all), got {self.camera}")
 
 
 def instruction_code(inputs_embeds: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
@@ -54,13 +69,17 @@ def instruction_code(inputs_embeds: torch.Tensor, text_mask: torch.Tensor) -> to
 class TargetLocator(nn.Module):
     """(vision states [B, N, d], instruction code [B, d]) -> [B, 5] GROUNDING_FEATURES (scaled)."""
 
-    def __init__(self, hidden_size: int, num_layers: int, cfg: LocatorConfig):
+    def __init__(self, hidden_size: int, num_layers: int, cfg: LocatorConfig, num_cameras: int = 1):
         super().__init__()
         v = int(cfg.token_layer)
         if not -num_layers <= v < num_layers:
             raise ValueError(f"policy.locator.token_layer={v} is not a decoder layer of this backbone "
                              f"({num_layers} layers: 0..{num_layers - 1}, or negative from the end)")
+        if cfg.camera is not None and not int(cfg.camera) < int(num_cameras):
+            raise ValueError(f"policy.locator.camera={cfg.camera} but the backbone has {num_cameras} camera(s): "
+                             f"use 0..{num_cameras - 1}, or null for all")
         self.cfg = cfg
+        self.num_cameras = int(num_cameras)
         d, w = int(hidden_size), int(cfg.width)
         self.norm = nn.LayerNorm(d)
         self.key = nn.Linear(d, w)
@@ -72,6 +91,15 @@ class TargetLocator(nn.Module):
         self.height = nn.Sequential(nn.Linear(d, w), nn.GELU(), nn.Linear(w, 1))
 
     def forward(self, vision: torch.Tensor, instruction: torch.Tensor, vision_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """`vision`: every camera's vision tokens, camera-major (the policy's `raw_features: vision`)."""
+        if self.cfg.camera is not None:
+            n = vision.shape[1] // self.num_cameras
+            if n * self.num_cameras != vision.shape[1]:
+                raise ValueError(f"the locator got {vision.shape[1]} vision tokens, not a multiple of the "
+                                 f"{self.num_cameras} cameras: it needs policy.raw_features=vision")
+            sl = slice(int(self.cfg.camera) * n, (int(self.cfg.camera) + 1) * n)
+            vision = vision[:, sl]
+            vision_mask = None if vision_mask is None else vision_mask[:, sl]
         v = self.norm(vision.float())
         c = instruction.float()
         score = torch.einsum("bnw,bw->bn", self.key(v), self.code(c)) / self.key.out_features ** 0.5
@@ -99,3 +127,25 @@ def locator_errors_cm(pred: torch.Tensor, target_m: torch.Tensor) -> dict[str, f
     e = (pred.detach().float() / GROUNDING_SCALE - target_m.float()) * 100
     return {"target_xy_cm": float(e[:, :2].norm(dim=1).mean()), "target_height_cm": float(e[:, 2].abs().mean()),
             "plate_xy_cm": float(e[:, 3:].norm(dim=1).mean())}
+
+
+def first_frame_table(episode: torch.Tensor, frame: torch.Tensor, answers: torch.Tensor) -> torch.Tensor:
+    """[max episode + 1, 5] each episode's answer on its first frame (frame 0); NaN rows for episodes not
+    among these frames. What a policy with `read_at: first` acts on for every frame of that episode."""
+    first = (frame == 0).nonzero().flatten()
+    n = int(episode.max()) + 1 if len(episode) else 0
+    table = torch.full((n, answers.shape[1]), float("nan"))
+    table[episode[first]] = answers[first].float()
+    return table
+
+
+def per_episode(table: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
+    """[B, 5] the table's rows for these episodes; an error names the episodes it lacks."""
+    ep = episode.long().cpu()
+    bad = (ep < 0) | (ep >= table.shape[0])
+    rows = table[ep.clamp(0, max(0, table.shape[0] - 1))] if table.shape[0] else torch.full((len(ep), 5), float("nan"))
+    bad = bad | rows.isnan().any(1)
+    if bool(bad.any()):
+        raise KeyError(f"no first-frame locator answer for episodes {sorted(set(ep[bad].tolist()))[:8]}: the table "
+                       "holds the train/val episodes of the run that made it (policy.locator.read_at=first)")
+    return rows

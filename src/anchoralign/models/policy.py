@@ -91,7 +91,11 @@ class VLAPolicy(nn.Module):
         # backbone, so every arm's backbone learns from the paper's losses alone.
         self.locator = None
         if locator is not None:
-            self.locator = TargetLocator(d, int(backbone.num_layers), LocatorConfig(**dict(locator)))
+            lcfg = LocatorConfig(**dict(locator))
+            if lcfg.camera is not None and raw_features != "vision":
+                raise ValueError("policy.locator.camera points at one camera's vision tokens, which needs "
+                                 f"policy.raw_features=vision (got {raw_features!r}); or set policy.locator.camera=null")
+            self.locator = TargetLocator(d, int(backbone.num_layers), lcfg, int(backbone.num_cameras))
             self.locator_projector = nn.Linear(len(GROUNDING_FEATURES), d)
         self._set_trainable()
 
@@ -146,8 +150,11 @@ class VLAPolicy(nn.Module):
 
     # --- forward --------------------------------------------------------------------------
     def encode(self, images: torch.Tensor, instructions: Sequence[str], proprio: torch.Tensor,
-               extra_embeds: torch.Tensor | None = None) -> tuple[BackboneOutput, HeadContext, torch.Tensor]:
-        """`extra_embeds` [B, E, d] go after the action queries (FAST inputs); the head never reads them."""
+               extra_embeds: torch.Tensor | None = None,
+               grounding: torch.Tensor | None = None) -> tuple[BackboneOutput, HeadContext, torch.Tensor]:
+        """`extra_embeds` [B, E, d] go after the action queries (FAST inputs); the head never reads them.
+        `grounding` [B, 5]: the locator's answer to use instead of reading these frames (its reading of
+        the episode's first observation, with `locator.read_at: first`: models/rollout.py keeps it)."""
         B = images.shape[0]
         queries = self.action_queries.unsqueeze(0).expand(B, -1, -1)
         E = 0 if extra_embeds is None else int(extra_embeds.shape[1])
@@ -180,8 +187,9 @@ class VLAPolicy(nn.Module):
         tokens, tokens_mask = out.final_hidden[:, : T - E], out.attention_mask[:, : T - E].bool()
         if self.insulate_action_head:  # KI's stop-gradient: L_action stops at the head
             raw, qs, tokens = tuple(h.detach() for h in raw), tuple(h.detach() for h in qs), tokens.detach()
-        g = None if self.locator is None else self.locator.read(
-            tuple(h.detach() for h in raw), self.instruction_code(out), raw_mask)
+        g = grounding
+        if g is None and self.locator is not None:
+            g = self.locator.read(tuple(h.detach() for h in raw), self.instruction_code(out), raw_mask)
         ctx = HeadContext(raw_states=raw, raw_mask=raw_mask, query_states=qs, tokens=tokens,
                           tokens_mask=tokens_mask, proprio=self.proprio_token(proprio.to(out.final_hidden.dtype), g),
                           grounding=g)
@@ -203,15 +211,18 @@ class VLAPolicy(nn.Module):
             p = p + self.locator_projector(grounding.detach().to(p.dtype)).unsqueeze(1)
         return p
 
-    def forward(self, batch: Batch, action_token_inputs: torch.Tensor | None = None) -> PolicyOutput:
+    def forward(self, batch: Batch, action_token_inputs: torch.Tensor | None = None,
+                grounding: torch.Tensor | None = None) -> PolicyOutput:
         """`action_token_inputs` [B, E] FAST ids (teacher forcing: the chunk's tokens but the last); their
-        logits come back for E + 1 targets, the first scored at the last action query."""
+        logits come back for E + 1 targets, the first scored at the last action query. `grounding`: see
+        `encode` (training passes each frame's episode-start answer when the locator reads at the start)."""
         extra = None
         if action_token_inputs is not None:
             if self.action_token_rows is None:
                 raise ValueError("FAST token inputs given but the policy has no FAST rows: set policy.action_tokens")
             extra = self.action_token_rows.embed(action_token_inputs)
-        out, ctx, h_pre = self.encode(batch.images, batch.instructions, batch.proprio, extra_embeds=extra)
+        out, ctx, h_pre = self.encode(batch.images, batch.instructions, batch.proprio, extra_embeds=extra,
+                                      grounding=grounding)
         logits = self.align_head(h_pre, self.backbone.lm_head)
         act = self.action_head.loss(ctx, batch.actions, batch.action_is_pad) if batch.actions is not None else None
         tok_logits = None
@@ -222,9 +233,10 @@ class VLAPolicy(nn.Module):
                             action_token_logits=tok_logits)
 
     @torch.no_grad()
-    def predict_actions(self, images: torch.Tensor, instructions: Sequence[str], proprio: torch.Tensor) -> torch.Tensor:
-        """[B, K, 7] normalised actions (gripper in [0, 1] as trained)."""
-        _, ctx, _ = self.encode(images, instructions, proprio)
+    def predict_actions(self, images: torch.Tensor, instructions: Sequence[str], proprio: torch.Tensor,
+                        grounding: torch.Tensor | None = None) -> torch.Tensor:
+        """[B, K, 7] normalised actions (gripper in [0, 1] as trained); `grounding`: see `encode`."""
+        _, ctx, _ = self.encode(images, instructions, proprio, grounding=grounding)
         return self.action_head.predict(ctx)
 
     @torch.no_grad()

@@ -47,13 +47,28 @@ class VLARolloutPolicy:
         self.image_size = self.meta.get("image_size")
         self.crop_area = self.meta.get("crop_area")
         self._dir_tokens = None
+        # A locator read on the episode's first observation (models/grounding.py, read_at: first) is
+        # kept here until reset(): the policy acts on that answer for the whole episode. This is the
+        # rollout's only episode state (the policy server keeps one per connection).
+        loc = getattr(policy, "locator", None)
+        self.latch_grounding = loc is not None and loc.cfg.read_at == "first"
+        self.episode_grounding: torch.Tensor | None = None
         # The evaluation labels executed chunks with `normalize_actions` when the policy has it, else on
         # the env actions themselves: offer it only when the labels were trained in normalised space.
         if self.meta.get("label_space", "raw") == "normalized":
             self.normalize_actions = self._normalize_actions
 
-    def reset(self) -> None:  # stateless between queries: every chunk starts from the current observation
-        pass
+    def reset(self) -> None:
+        """A new episode: every chunk starts from the current observation, and the locator (if the
+        policy reads it at the episode's start) reads the next one."""
+        self.episode_grounding = None
+
+    def _encode(self, obs):
+        images, instr, proprio = self._inputs(obs)
+        out = self.policy.encode(images, instr, proprio, grounding=self.episode_grounding)
+        if self.latch_grounding and self.episode_grounding is None:
+            self.episode_grounding = out[1].grounding
+        return out
 
     # --- observation -> model inputs ---------------------------------------------------------
     def _inputs(self, obs) -> tuple[torch.Tensor, list[str], torch.Tensor]:
@@ -77,16 +92,15 @@ class VLARolloutPolicy:
 
     @torch.no_grad()
     def act_chunk(self, obs) -> np.ndarray:
-        images, instr, proprio = self._inputs(obs)
-        return self._env_actions(self.policy.predict_actions(images, instr, proprio)[0])
+        _, ctx, _ = self._encode(obs)
+        return self._env_actions(self.policy.action_head.predict(ctx)[0])
 
     @torch.no_grad()
     def act_and_diagnose(self, obs) -> tuple[np.ndarray, int | None]:
         """`act_chunk(obs)` and `diagnose(obs)` from one backbone pass (the policy server answers both)."""
         if self._direction_tokens() is None:
             return self.act_chunk(obs), None
-        images, instr, proprio = self._inputs(obs)
-        _, ctx, h_pre = self.policy.encode(images, instr, proprio)
+        _, ctx, h_pre = self._encode(obs)
         chunk = self._env_actions(self.policy.action_head.predict(ctx)[0])
         logits = self.policy.align_head(h_pre, self.policy.backbone.lm_head)[0]
         return chunk, int(logits[self._dir_tokens.to(logits.device)].argmax())

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import wire
-from .server import DIAGNOSE_KEY, IMAGE_PREFIX, RESIZE_KEY, STATE_KEY
+from .server import DIAGNOSE_KEY, IMAGE_PREFIX, RESET_KEY, RESIZE_KEY, STATE_KEY
 
 
 class ServerError(RuntimeError):
@@ -78,16 +78,21 @@ class RemoteRolloutPolicy:
         self.name = url
         self.norm_stats = NormStats.from_dict(meta["norm_stats"]) if meta.get("norm_stats") else None
         self._last: tuple[int, int | None] | None = None  # (id(obs), direction) of the last query
+        self._new_episode = False  # set by reset(): the next request starts an episode
         # As the in-process policy: labels in normalised space only when the policy was trained so.
         if meta.get("label_space") == "normalized" and self.norm_stats is not None:
             self.normalize_actions = self._normalize_actions
 
     def reset(self) -> None:
         self._last = None
+        self._new_episode = True  # the next request says so: a stateful policy reads it afresh (server.py)
 
     def _request(self, obs, diagnose: bool) -> dict[str, Any]:
         req: dict[str, Any] = {self.instruction_key: str(obs.instruction),
                                STATE_KEY: np.asarray(obs.proprio, dtype=np.float32), DIAGNOSE_KEY: diagnose}
+        if self._new_episode:
+            req[RESET_KEY] = True
+            self._new_episode = False
         for key, spec in self.observation.items():
             if not key.startswith(IMAGE_PREFIX):
                 continue

@@ -9,6 +9,11 @@ Protocol (openpi's `WebsocketPolicyServer`, which `openpi-client` speaks):
 - a request that cannot be served is answered by a *text* frame naming the problem (openpi's client
   raises it as RuntimeError). Unlike openpi, which closes the connection after any error, the
   connection stays open: the next request on it is served;
+- a policy that reads its target locator on the episode's first observation (metadata
+  ``"episode_state": true``; models/grounding.py, ``read_at: first``) keeps that reading per
+  connection: a request with ``"anchoralign/reset": True`` starts a new episode (that observation
+  is read), as does a connection's first request. The package's client sends it after `reset()`;
+  another client must send it at each episode start, or open a new connection per episode;
 - ``Authorization: Api-Key <key>`` is required when a key is configured (401 otherwise), and
   ``GET /healthz`` answers 200.
 
@@ -47,6 +52,7 @@ PROMPT_KEY = "prompt"
 ACTIONS_KEY = "actions"
 DIAGNOSE_KEY = "anchoralign/diagnose"
 RESIZE_KEY = "anchoralign/resize"
+RESET_KEY = "anchoralign/reset"
 PROTOCOL = "openpi-websocket-msgpack"
 DEFAULT_MAX_MESSAGE_BYTES = 8 * 2 ** 20
 # A frame above this many times the limit is not read at all: websockets closes the connection with
@@ -92,6 +98,8 @@ def policy_metadata(rollout, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES)
                    "convention": "[dx, dy, dz, droll, dpitch, dyaw, gripper], de-normalised; gripper 1 = closed"},
         "diagnose_key": DIAGNOSE_KEY, "direction_words": list(DIRECTION_WORDS),
         "resize_key": RESIZE_KEY,  # true: images of any [H, W, 3] size are resized by the server as in-process
+        # true: the policy keeps a reading per episode; send reset_key: true with each episode's first request
+        "episode_state": bool(getattr(rollout, "latch_grounding", False)), "reset_key": RESET_KEY,
         "label_space": str(rollout.meta.get("label_space", "raw")), "norm_stats": rollout.norm_stats.to_dict(),
         "max_message_bytes": int(max_message_bytes),
     }
@@ -144,6 +152,8 @@ def parse_request(msg: Any, metadata: dict[str, Any]) -> tuple[_Observation, boo
     diagnose = msg.get(DIAGNOSE_KEY, False)
     if not isinstance(diagnose, bool):
         raise RequestError(f"{DIAGNOSE_KEY} must be true or false, got {diagnose!r:.40}")
+    if not isinstance(msg.get(RESET_KEY, False), bool):
+        raise RequestError(f"{RESET_KEY} must be true or false, got {msg.get(RESET_KEY)!r:.40}")
     return _Observation(images, np.asarray(msg[STATE_KEY], dtype=np.float32), prompt), diagnose
 
 
@@ -158,12 +168,19 @@ class PolicyServer:
         self.errors = 0  # error replies
 
     # --- one request ------------------------------------------------------------------------
-    def infer(self, obs: _Observation, diagnose: bool) -> dict[str, Any]:
+    def infer(self, obs: _Observation, diagnose: bool, episode: dict | None = None) -> dict[str, Any]:
+        """`episode`: the connection's episode state ({} at an episode's start), read and written back
+        around the rollout's own (one request at a time: the single worker thread)."""
         t0 = time.perf_counter()
+        stateful = episode is not None and self.metadata.get("episode_state")
+        if stateful:
+            self.rollout.episode_grounding = episode.get("grounding")
         if diagnose:
             chunk, word = self.rollout.act_and_diagnose(obs)
         else:
             chunk, word = self.rollout.act_chunk(obs), None
+        if stateful:
+            episode["grounding"] = self.rollout.episode_grounding
         out: dict[str, Any] = {ACTIONS_KEY: np.asarray(chunk, dtype=np.float32)}
         if diagnose:
             out["direction"] = -1 if word is None else int(word)
@@ -179,6 +196,7 @@ class PolicyServer:
         import websockets
 
         loop = asyncio.get_running_loop()
+        episode: dict = {}  # this connection's episode state (see the module docstring)
         try:
             await ws.send(wire.packb(self.metadata))
             async for frame in ws:
@@ -190,12 +208,15 @@ class PolicyServer:
                                                 f"{self.config.max_message_bytes} bytes (metadata 'max_message_bytes')")
                     continue
                 try:
-                    obs, diagnose = parse_request(wire.unpackb(frame), self.metadata)
+                    msg = wire.unpackb(frame)
+                    obs, diagnose = parse_request(msg, self.metadata)
                 except (wire.WireError, RequestError) as e:
                     await self._reply_error(ws, str(e))
                     continue
+                if msg.get(RESET_KEY, False):
+                    episode = {}
                 try:
-                    out = await loop.run_in_executor(self._executor, self.infer, obs, diagnose)
+                    out = await loop.run_in_executor(self._executor, self.infer, obs, diagnose, episode)
                 except Exception as e:  # the policy failed on a valid request: say so, keep serving
                     log.exception("inference failed")
                     await self._reply_error(ws, f"inference failed: {type(e).__name__}: {e}")

@@ -57,7 +57,7 @@ class HeadWarmupConfig:
     seed: int = 0
     # the target locator's scenes (only for a policy with policy.locator; data/grounding.py)
     locator_scenes: int = 3000
-    locator_steps: int = 3000
+    locator_steps: int = 6000
     locator_batch_size: int = 64
     locator_lr: float = 1.0e-3
     locator_robot_noise: tuple[float, float] = (0.02, 0.15)
@@ -83,6 +83,8 @@ class CachedContexts:
     is_pad: torch.Tensor  # [N, K] bool
     grounding: torch.Tensor | None = None  # [N, 5] the policy's locator's answers (set by `locate`)
     instruction: torch.Tensor | None = None  # [N, d] fp16 the locator's instruction code (policies with a locator)
+    episode: torch.Tensor | None = None  # [N] long: the frames' episode indices (rendered scenes: -1)
+    frame: torch.Tensor | None = None  # [N] long: their index in the episode
 
     def __len__(self) -> int:
         return int(self.raw.shape[0])
@@ -117,7 +119,7 @@ def cache_contexts(policy, loader, desc: str = "cache", progress: bool = True) -
             code = policy.instruction_code(out).half() if getattr(policy, "locator", None) is not None else None
             parts.append(CachedContexts(torch.stack(ctx.raw_states, 1).half(), ctx.raw_mask,
                                         torch.stack(ctx.query_states, 1).half(), b.proprio, b.actions, b.action_is_pad,
-                                        instruction=code))
+                                        instruction=code, episode=b.episode_index, frame=b.frame_index))
     finally:
         policy.train(was_training)
     if not parts:
@@ -135,13 +137,13 @@ def concat(parts: list[CachedContexts]) -> CachedContexts:
         m = torch.ones(len(p), p.raw.shape[2], dtype=torch.bool) if p.raw_mask is None else p.raw_mask
         return nn.functional.pad(m, (0, n - m.shape[1]), value=False)
 
+    def cat(name):
+        return None if any(getattr(p, name) is None for p in parts) else torch.cat([getattr(p, name) for p in parts])
+
     m = torch.cat([mask(p) for p in parts])
     return CachedContexts(torch.cat([nn.functional.pad(p.raw, (0, 0, 0, n - p.raw.shape[2])) for p in parts]),
-                          None if bool(m.all()) else m, torch.cat([p.queries for p in parts]),
-                          torch.cat([p.proprio for p in parts]), torch.cat([p.actions for p in parts]),
-                          torch.cat([p.is_pad for p in parts]),
-                          instruction=None if any(p.instruction is None for p in parts) else
-                          torch.cat([p.instruction for p in parts]))
+                          None if bool(m.all()) else m, cat("queries"), cat("proprio"), cat("actions"), cat("is_pad"),
+                          instruction=cat("instruction"), episode=cat("episode"), frame=cat("frame"))
 
 
 def head_l1(policy, data: CachedContexts, batch: int = 256) -> float:
@@ -261,6 +263,49 @@ def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, pro
     return {**errors, "loss": last}
 
 
+def answer_frames(policy, pl_module, train: CachedContexts, val: CachedContexts | None) -> None:
+    """The locator's answers the head will read on the cached demo frames, as it reads them in
+    rollouts: every frame's own (`read_at: every`) or its episode's first frame's (`read_at: first`;
+    that table then also feeds finetuning, through `pl_module.set_episode_grounding`)."""
+    from anchoralign.models.grounding import first_frame_table, per_episode
+
+    parts = [train] + ([] if val is None else [val])
+    for p in parts:
+        p.grounding = locate(policy, p)
+    if policy.locator.cfg.read_at != "first":
+        return
+    table = merge_tables([first_frame_table(p.episode, p.frame, p.grounding) for p in parts])
+    for p in parts:
+        p.grounding = per_episode(table, p.episode)
+    if hasattr(pl_module, "set_episode_grounding"):
+        pl_module.set_episode_grounding(table)
+
+
+def merge_tables(tables: list[torch.Tensor]) -> torch.Tensor:
+    """One [episodes, 5] first-frame table from several (train, val), each filling its own rows."""
+    table = torch.full((max(t.shape[0] for t in tables), tables[0].shape[1]), float("nan"))
+    for t in tables:
+        k = ~t.isnan().any(1)
+        table[: t.shape[0]][k] = t[k]
+    return table
+
+
+def first_frame_grounding(policy, datasets, crop_area: float | None = None, batch_size: int = 32) -> torch.Tensor:
+    """The first-frame table (models.grounding.first_frame_table) of these ChunkDatasets' episodes, read
+    by the policy's locator as the rollout sees the frames; for runs that have no head warm-up."""
+    from torch.utils.data import Subset
+
+    from anchoralign.models.grounding import first_frame_table
+
+    tables = []
+    for ds in datasets:
+        loader = DataLoader(Subset(ds, ds.first_frames().tolist()), batch_size=batch_size,
+                            collate_fn=EvalViewCollate(crop_area))
+        c = cache_contexts(policy, loader, "locate first frames", progress=False)
+        tables.append(first_frame_table(c.episode, c.frame, locate(policy, c)))
+    return merge_tables(tables)
+
+
 class EvalViewCollate:
     """`collate`, then the rollout's view of the frames: the centre crop of the training crop's area
     (models/rollout.py applies it to every observation when the run trained with random crops)."""
@@ -346,9 +391,7 @@ class HeadWarmup(pl.Callback):
 
         if getattr(policy, "locator", None) is not None:
             self.result.update(self._warm_locator(policy, dm, log_fn, trainer.is_global_zero))
-            train.grounding = locate(policy, train)
-            if val is not None:
-                val.grounding = locate(policy, val)
+            answer_frames(policy, pl_module, train, val)
         t1 = time.perf_counter()
         before_val = head_l1(policy, val) if val is not None else float("nan")
         curve = fit_head(policy, train, self.cfg, log_fn, progress=trainer.is_global_zero)

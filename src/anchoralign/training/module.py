@@ -145,6 +145,10 @@ class AnchorAlignModule(pl.LightningModule):
         self.norm_stats = norm_stats
         self.run_config = config or {}
         self.meta = dict(meta or {})  # what a rollout needs to rebuild the inputs: cameras, image size, crop
+        # [episodes, 5] the locator's answer on each train/val episode's first frame, which a policy
+        # with locator.read_at=first acts on for all of that episode's frames (set by the head warm-up,
+        # else computed at fit start; saved in checkpoints)
+        self.episode_grounding: torch.Tensor | None = None
         self.anchor_layers = resolve_layers(objective.anchor_layers, int(policy.backbone.num_layers))
         self.anchor: AnchorTeacher | None = None
         if objective.lambda_anchor > 0:
@@ -185,7 +189,8 @@ class AnchorAlignModule(pl.LightningModule):
             ids = self.fast_tokenizer.encode_batch(batch.actions.detach().float().cpu().numpy())
             fast = token_targets(ids, self.policy.action_token_rows.lm_vocab, self.policy.backbone.end_id,
                                  device=batch.actions.device)
-        out = self.policy(batch, action_token_inputs=None if fast is None else fast.inputs)
+        out = self.policy(batch, action_token_inputs=None if fast is None else fast.inputs,
+                          grounding=self._episode_grounding(batch))
         L_action = out.action.loss
         terms = {"loss_action": L_action}
         total = L_action
@@ -225,9 +230,38 @@ class AnchorAlignModule(pl.LightningModule):
                      prog_bar=k in ("loss", "loss_action", "align_acc"), batch_size=batch_size, sync_dist=not on_step)
 
     def on_fit_start(self) -> None:
+        # The head warm-up (a callback: its hook runs first) or the resumed checkpoint usually set it.
+        if self._reads_first_frame() and self.episode_grounding is None:
+            from anchoralign.training.head_warmup import first_frame_grounding
+
+            dm = self.trainer.datamodule
+            sets = [getattr(dm, "train_set", None), getattr(dm, "val_set", None)]
+            if dm is None or sets[0] is None:
+                raise ValueError("policy.locator.read_at=first reads each episode's first frame from the run's "
+                                 "DataModule; fit with a datamodule, or set policy.locator.read_at=every")
+            crop = getattr(getattr(dm, "augment", None), "crop_area", None)
+            self.set_episode_grounding(first_frame_grounding(self.policy, [d for d in sets if d is not None], crop))
         # A pretrained backbone is loaded in eval mode; training runs in train mode (the frozen arm
         # keeps its backbone in eval through VLAPolicy.train, the anchor copy through AnchorTeacher.train).
         self.train()
+
+    # ------------------------------------------------------------------ the locator's episode answers
+    def _reads_first_frame(self) -> bool:
+        loc = getattr(self.policy, "locator", None)
+        return loc is not None and loc.cfg.read_at == "first"
+
+    def set_episode_grounding(self, table: torch.Tensor) -> None:
+        self.episode_grounding = table.detach().float().cpu()
+
+    def _episode_grounding(self, batch: Batch) -> torch.Tensor | None:
+        if not self._reads_first_frame():
+            return None
+        from anchoralign.models.grounding import per_episode
+
+        if self.episode_grounding is None:
+            raise RuntimeError("policy.locator.read_at=first but no first-frame answers were computed: "
+                               "they are made at fit start (LightningModule.on_fit_start)")
+        return per_episode(self.episode_grounding, batch.episode_index).to(batch.proprio.device)
 
     def training_step(self, batch: Batch, batch_idx: int):
         terms = self.compute_losses(batch)
@@ -264,6 +298,7 @@ class AnchorAlignModule(pl.LightningModule):
             "action_dim": int(self.policy.action_head.action_dim),
             "meta": self.meta,
             "fast_tokenizer": None if self.fast_tokenizer is None else self.fast_tokenizer.to_dict(),
+            "episode_grounding": self.episode_grounding,
         }
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
@@ -272,3 +307,5 @@ class AnchorAlignModule(pl.LightningModule):
             self.norm_stats = NormStats.from_dict(payload["norm_stats"])
         if payload.get("fast_tokenizer"):  # the tokenizer the run's FAST rows were trained with
             self.fast_tokenizer = FastTokenizer.from_dict(payload["fast_tokenizer"])
+        if payload.get("episode_grounding") is not None:  # a resumed run skips the warm-up that made it
+            self.set_episode_grounding(payload["episode_grounding"])
