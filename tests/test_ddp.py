@@ -16,8 +16,10 @@ def test_ddp_two_gloo_processes_with_an_all_stationary_rank(tmp_path: Path, tiny
     out = tmp_path / "ddp.json"
     # strategy=ddp (find_unused_parameters=False): DDP raises if any trainable parameter of either
     # rank misses its gradient, so this proves L_align stays in the graph on the stationary rank.
+    # The fixture fits hand-made chunks through a plain DataLoader: no DataModule whose episodes' first
+    # frames the locator could read (read_at=first refuses that, saying so), so it reads every frame.
     run([REPO / "tests" / "fixtures" / "ddp_objective.py", out, tiny_dataset, "+experiment=anchor_align",
-         "trainer.strategy=ddp", "trainer.max_steps=3", "data.batch_size=2"], timeout=900)
+         "trainer.strategy=ddp", "trainer.max_steps=3", "data.batch_size=2", "policy.locator.read_at=every"], timeout=900)
     res = json.loads(out.read_text())
     assert res["world_size"] == 2 and res["strategy"] == "DDPStrategy" and res["find_unused_parameters"] is False
     assert "lambda_anchor=0.1" in res["objective"] and "lambda_align=0.02" in res["objective"]

@@ -39,8 +39,8 @@ head_warmup:                    # LP-FT: the new action head first trains on cac
   # the policy's target locator (policy.locator): rendered scenes, ~28 ms each to render + ~22 ms to
   # cache here; its held-out error is logged as warmup/locator_heldout_*_cm
   locator_scenes: 3000
-  locator_steps: 6000           # ~2 min; held out 2.45 cm where 3,000 steps gave 3.2-3.7 (more scenes did not help:
-                                # experiments/README.md, "locator_reads")
+  locator_steps: 6000           # ~2 min; held out 2.3-2.7 cm where 3,000 steps gave 3.2-3.7 (7,200 scenes instead
+                                # of 2,700: 0.0-0.2 cm better; experiments/README.md, "locator_reads")
   locator_batch_size: 64
   locator_lr: 1.0e-3
   locator_robot_noise: [0.02, 0.15]   # joint noise range (rad): wider than the episodes' 0.02, for the wrist view
