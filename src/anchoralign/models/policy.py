@@ -188,6 +188,8 @@ class VLAPolicy(nn.Module):
         if self.insulate_action_head:  # KI's stop-gradient: L_action stops at the head
             raw, qs, tokens = tuple(h.detach() for h in raw), tuple(h.detach() for h in qs), tokens.detach()
         g = grounding
+        if g is not None and self.locator is None:
+            raise ValueError("a locator answer (grounding) was passed, but this policy has no locator (policy.locator=null)")
         if g is None and self.locator is not None:
             g = self.locator.read(tuple(h.detach() for h in raw), self.instruction_code(out), raw_mask)
         ctx = HeadContext(raw_states=raw, raw_mask=raw_mask, query_states=qs, tokens=tokens,
