@@ -20,6 +20,11 @@ layouts instead). The code reads the instruction alone on purpose: made from the
 states, which have also seen the image, it sometimes learnt the layouts again (3.6 cm in one run,
 11 cm in another with another initialisation).
 
+Which tokens and when (docs/design.md §6.9): the front camera's only (`camera`: it is fixed to the
+table; a wrist token's table position depends on the arm's pose), and by default once per episode,
+on its first observation (`read_at: first`): mid-episode the arm hides the target from the front
+camera and the answer was 9-11 cm off (experiments/README.md, "locator_reads").
+
 Units: GROUNDING_FEATURES in world metres times GROUNDING_SCALE (decimetres: the table spans about
 ±0.3 m, heights 3-8 cm), so the regression targets are of order one.
 """
