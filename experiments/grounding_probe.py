@@ -129,27 +129,33 @@ def errors_cm(m, cond, tokens, y, mu, sd) -> np.ndarray:
     return np.array([np.hypot(e[:, 0], e[:, 1]).mean(), np.abs(e[:, 2]).mean(), np.hypot(e[:, 3], e[:, 4]).mean()])
 
 
-def encode_all(args) -> dict:
-    """Encode the demo frames and the free scenes through the frozen VLM, with their labels."""
+def frozen_run(overrides, num_workers: int = 1):
+    """(config, set-up DataModule, eval-mode policy) of `+experiment=frozen_backbone` with `overrides`:
+    the frozen shipped VLM on the default data, as train.py would build them."""
     from hydra import compose, initialize_config_dir
     from hydra.core.hydra_config import HydraConfig
     from hydra.utils import instantiate
 
-    from anchoralign.data.schema import Sample, collate
-    from anchoralign.data.transforms import center_crop_resize, to_float_chw
     from anchoralign.models.policy import build_policy
     from anchoralign.paths import conf_dir
-    from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
-    from anchoralign.sim.tabletop.vocabulary import COLOURS, SHAPES
 
     with initialize_config_dir(str(conf_dir()), version_base=None):
         cfg = compose("train", return_hydra_config=True,
-                      overrides=["+experiment=frozen_backbone", "data.num_workers=1", *args.overrides])
+                      overrides=["+experiment=frozen_backbone", f"data.num_workers={num_workers}", *overrides])
     HydraConfig.instance().set_config(cfg)
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("fit")
-    policy = build_policy(cfg).eval()
+    return cfg, dm, build_policy(cfg).eval()
+
+
+def encode_all(args) -> dict:
+    """Encode the demo frames and the free scenes through the frozen VLM, with their labels."""
+    from anchoralign.data.transforms import center_crop_resize, to_float_chw
+    from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
+    from anchoralign.sim.tabletop.vocabulary import COLOURS, SHAPES
+
+    cfg, dm, policy = frozen_run(args.overrides)
     crop = float(cfg.data.augment.crop_area) if cfg.data.get("augment") else 1.0
     t0 = time.perf_counter()
     train, val = cache_datamodule(policy, dm, HeadWarmupConfig(steps=1))

@@ -55,25 +55,13 @@ class Variant:
 
 def encode(args) -> dict:
     """Render and encode the scenes and the validation frames through the frozen shipped VLM."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.utils import instantiate
     from torch.utils.data import DataLoader
 
     from anchoralign.data.grounding import render_scenes
-    from anchoralign.models.policy import build_policy
-    from anchoralign.paths import conf_dir
     from anchoralign.training.head_warmup import EvalViewCollate, cache_contexts
-    from experiments.grounding_probe import demo_features
+    from experiments.grounding_probe import demo_features, frozen_run
 
-    with initialize_config_dir(str(conf_dir()), version_base=None):
-        cfg = compose("train", return_hydra_config=True,
-                      overrides=["+experiment=frozen_backbone", "data.num_workers=0", *args.overrides])
-    HydraConfig.instance().set_config(cfg)
-    dm = instantiate(cfg.data)
-    dm.prepare_data()
-    dm.setup("fit")
-    policy = build_policy(cfg).eval()
+    _, dm, policy = frozen_run(args.overrides, num_workers=0)
     view = EvalViewCollate(getattr(getattr(dm, "augment", None), "crop_area", None))
     t0 = time.perf_counter()
     val = cache_contexts(policy, DataLoader(dm.val_set, batch_size=32, collate_fn=view), "cache val frames")

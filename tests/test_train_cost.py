@@ -114,8 +114,7 @@ def test_flop_model_equals_torch_flop_counter_on_the_tiny_policy(tiny_arms):
     model = F.step_flops(shape)
     holder = {}
     # as a training step runs it: a locator read at the episode's start hands the step its answer
-    first = policy.locator is not None and policy.locator.cfg.read_at == "first"
-    g = torch.zeros(B, 5) if first else None
+    g = torch.zeros(B, 5) if policy.reads_locator_once else None
     fwd = _counted(lambda: holder.setdefault("out", policy(batch, grounding=g)))
     bwd = _counted(lambda: holder["out"].action.loss.backward())
     assert fwd == pytest.approx(_no_backbone_attention(model, 0), rel=1e-9)

@@ -240,8 +240,7 @@ class PolicyFramePredictor:
     def _episode_grounding(self, ep: int) -> torch.Tensor | None:
         """The locator's reading of the episode's first frame, for a policy that acts on it all episode
         (models/grounding.py, read_at: first), as in its rollouts; None otherwise."""
-        loc = getattr(self.policy, "locator", None)
-        if loc is None or loc.cfg.read_at != "first":
+        if not getattr(self.policy, "reads_locator_once", False):
             return None
         _, b = next(self._batches(ep, np.zeros(1, np.int64)))
         return self.policy.encode(b.images, b.instructions, b.proprio)[1].grounding

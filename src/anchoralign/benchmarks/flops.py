@@ -312,7 +312,7 @@ def shape_of(policy, batch: int, text_tokens: int) -> StepShape:
         finetune=policy.finetune, lora_rank=r, proprio_dim=policy.proprio_projector[0].in_features,
         action_dim=head.action_dim, raw_features=policy.raw_features, merge=int(getattr(pc, "projector_merge", 1)),
         locator_width=0 if policy.locator is None else int(policy.locator.cfg.width),
-        locator_cameras=0 if policy.locator is None or policy.locator.cfg.read_at == "first" else
+        locator_cameras=0 if policy.locator is None or policy.reads_locator_once else
         (bb.num_cameras if policy.locator.cfg.camera is None else 1),
     )
 

@@ -293,7 +293,7 @@ def build_arms(backbone: str, overrides: list[str], vqa_batch: int = 4, seed: in
                 fast = FastTokenizer.fit(smooth_chunks(2000, pol.chunk_size, seed), scale=float(cfg.fast.scale),
                                          vocab_size=int(cfg.fast.vocab_size))
             modules[arm] = AnchorAlignModule(pol, obj, optim, norm_stats=stats, cotrain=cotrain, fast_tokenizer=fast)
-            if pol.locator is not None:  # read_at=first: a step reads its episode's answer (the batch's episode 0)
+            if pol.reads_locator_once:  # a step reads its episode's answer from the table (the batch's episode 0)
                 modules[arm].set_episode_grounding(torch.zeros(1, 5))
     opt = modules["bc"].configure_optimizers()["optimizer"]
     return policy, modules, opt, cfgs

@@ -132,6 +132,12 @@ class VLAPolicy(nn.Module):
                 p.requires_grad_(False)
 
     @property
+    def reads_locator_once(self) -> bool:
+        """The locator reads an episode's first observation only (`policy.locator.read_at: first`): rollouts
+        keep that answer until reset, training gives every frame its episode's."""
+        return self.locator is not None and self.locator.cfg.read_at == "first"
+
+    @property
     def chunk_size(self) -> int:
         return int(self.action_head.chunk_size)
 

@@ -50,8 +50,7 @@ class VLARolloutPolicy:
         # A locator read on the episode's first observation (models/grounding.py, read_at: first) is
         # kept here until reset(): the policy acts on that answer for the whole episode. This is the
         # rollout's only episode state (the policy server keeps one per connection).
-        loc = getattr(policy, "locator", None)
-        self.latch_grounding = loc is not None and loc.cfg.read_at == "first"
+        self.latch_grounding = bool(getattr(policy, "reads_locator_once", False))
         self.episode_grounding: torch.Tensor | None = None
         # The evaluation labels executed chunks with `normalize_actions` when the policy has it, else on
         # the env actions themselves: offer it only when the labels were trained in normalised space.

@@ -267,43 +267,43 @@ def answer_frames(policy, pl_module, train: CachedContexts, val: CachedContexts 
     """The locator's answers the head will read on the cached demo frames, as it reads them in
     rollouts: every frame's own (`read_at: every`) or its episode's first frame's (`read_at: first`;
     that table then also feeds finetuning, through `pl_module.set_episode_grounding`)."""
-    from anchoralign.models.grounding import first_frame_table, per_episode
+    from anchoralign.models.grounding import per_episode
 
     parts = [train] + ([] if val is None else [val])
-    for p in parts:
-        p.grounding = locate(policy, p)
-    if policy.locator.cfg.read_at != "first":
+    if not policy.reads_locator_once:
+        for p in parts:
+            p.grounding = locate(policy, p)
         return
-    table = merge_tables([first_frame_table(p.episode, p.frame, p.grounding) for p in parts])
+    table = first_frame_answers(policy, parts)
     for p in parts:
         p.grounding = per_episode(table, p.episode)
     if hasattr(pl_module, "set_episode_grounding"):
         pl_module.set_episode_grounding(table)
 
 
-def merge_tables(tables: list[torch.Tensor]) -> torch.Tensor:
-    """One [episodes, 5] first-frame table from several (train, val), each filling its own rows."""
-    table = torch.full((max(t.shape[0] for t in tables), tables[0].shape[1]), float("nan"))
-    for t in tables:
-        k = ~t.isnan().any(1)
-        table[: t.shape[0]][k] = t[k]
-    return table
+def first_frame_answers(policy, parts: list[CachedContexts]) -> torch.Tensor:
+    """The first-frame table (models.grounding.first_frame_table) of these caches' episodes (train,
+    val): the locator reads only their frames 0."""
+    from anchoralign.models.grounding import first_frame_table
+
+    episode, frame, answers = [], [], []
+    for p in parts:
+        first = (p.frame == 0).nonzero().flatten()
+        episode.append(p.episode[first])
+        frame.append(p.frame[first])
+        answers.append(locate(policy, p, idx=first))
+    return first_frame_table(torch.cat(episode), torch.cat(frame), torch.cat(answers))
 
 
 def first_frame_grounding(policy, datasets, crop_area: float | None = None, batch_size: int = 32) -> torch.Tensor:
-    """The first-frame table (models.grounding.first_frame_table) of these ChunkDatasets' episodes, read
-    by the policy's locator as the rollout sees the frames; for runs that have no head warm-up."""
+    """`first_frame_answers` of these ChunkDatasets' episodes, their first frames cached as the rollout
+    sees them; for runs that have no head warm-up."""
     from torch.utils.data import Subset
 
-    from anchoralign.models.grounding import first_frame_table
-
-    tables = []
-    for ds in datasets:
-        loader = DataLoader(Subset(ds, ds.first_frames().tolist()), batch_size=batch_size,
-                            collate_fn=EvalViewCollate(crop_area))
-        c = cache_contexts(policy, loader, "locate first frames", progress=False)
-        tables.append(first_frame_table(c.episode, c.frame, locate(policy, c)))
-    return merge_tables(tables)
+    parts = [cache_contexts(policy, DataLoader(Subset(ds, ds.first_frames().tolist()), batch_size=batch_size,
+                                               collate_fn=EvalViewCollate(crop_area)), "locate first frames", progress=False)
+             for ds in datasets]
+    return first_frame_answers(policy, parts)
 
 
 class EvalViewCollate:

@@ -231,7 +231,7 @@ class AnchorAlignModule(pl.LightningModule):
 
     def on_fit_start(self) -> None:
         # The head warm-up (a callback: its hook runs first) or the resumed checkpoint usually set it.
-        if self._reads_first_frame() and self.episode_grounding is None:
+        if self.policy.reads_locator_once and self.episode_grounding is None:
             from anchoralign.training.head_warmup import first_frame_grounding
 
             dm = self.trainer.datamodule
@@ -246,15 +246,11 @@ class AnchorAlignModule(pl.LightningModule):
         self.train()
 
     # ------------------------------------------------------------------ the locator's episode answers
-    def _reads_first_frame(self) -> bool:
-        loc = getattr(self.policy, "locator", None)
-        return loc is not None and loc.cfg.read_at == "first"
-
     def set_episode_grounding(self, table: torch.Tensor) -> None:
         self.episode_grounding = table.detach().float().cpu()
 
     def _episode_grounding(self, batch: Batch) -> torch.Tensor | None:
-        if not self._reads_first_frame():
+        if not self.policy.reads_locator_once:
             return None
         from anchoralign.models.grounding import per_episode
 
