@@ -146,7 +146,10 @@ def test_sigkill_then_resume_matches_uninterrupted_train_py(tmp_path: Path, tiny
     args = ["train.py", *tiny_train_args(tiny_dataset, steps=8, every=2), EXACT_RESUME]
     run([*args, f"hydra.run.dir={tmp_path / 'ref'}"])
     res = tmp_path / "res"
-    kill_after([*args, f"hydra.run.dir={res}"], res / "checkpoints" / "step_000004.ckpt")
+    # held after step 4 (never released) so the kill lands mid-run however fast the machine is
+    hold = ["++callbacks.hold._target_=anchoralign.testing.hold.HoldAtStep", "++callbacks.hold.step=4",
+            f"++callbacks.hold.until={tmp_path / 'never'}"]
+    kill_after([*args, *hold, f"hydra.run.dir={res}"], res / "checkpoints" / "step_000004.ckpt")
     run([*args, f"hydra.run.dir={res}"])
     a, b = metrics(tmp_path / "ref"), metrics(res)
     assert b["global_step"] == a["global_step"] == 8
@@ -156,3 +159,25 @@ def test_sigkill_then_resume_matches_uninterrupted_train_py(tmp_path: Path, tiny
     wb = torch.load(res / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
     assert wa.keys() == wb.keys()
     assert max(float((wa[k].float() - wb[k].float()).abs().max()) for k in wa) < 1e-6
+
+
+def test_hold_at_step_waits_for_its_file_and_lets_go_on_sigterm(tmp_path: Path) -> None:
+    """The hold the kill/requeue tests use: it blocks only at its step, until the file appears,
+    lets go when Lightning has seen SIGTERM, and names the file when it gives up."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from anchoralign.testing.hold import HoldAtStep
+
+    release = tmp_path / "release"
+    hold = HoldAtStep(step=4, until=str(release), timeout_s=5.0, poll_s=0.01)
+    hold.on_train_batch_start(SimpleNamespace(global_step=3, received_sigterm=False), None, None, 0)  # other steps pass
+    threading.Timer(0.3, release.touch).start()
+    t0 = time.monotonic()
+    hold.on_train_batch_start(SimpleNamespace(global_step=4, received_sigterm=False), None, None, 0)
+    assert release.exists() and time.monotonic() - t0 >= 0.25
+    never = HoldAtStep(step=4, until=str(tmp_path / "never"), timeout_s=0.2, poll_s=0.01)
+    never.on_train_batch_start(SimpleNamespace(global_step=4, received_sigterm=True), None, None, 0)  # SIGTERM: go
+    with pytest.raises(TimeoutError, match="never"):
+        never.on_train_batch_start(SimpleNamespace(global_step=4, received_sigterm=False), None, None, 0)

@@ -46,8 +46,13 @@ def _state(job: str) -> str:
 
 
 def test_multi_seed_sweep_on_slurm_resumes_a_requeued_job(cluster, tmp_path: Path, tiny_dataset: Path) -> None:
-    steps = 24  # long enough (seconds) that the requeue after step 4 lands mid-run even on an idle machine
-    tiny = [*tiny_train_args(tiny_dataset, steps=steps, every=4), EXACT_RESUME]
+    steps = 24
+    # Every run holds after step 4 (its checkpoint written) until `release` exists: the requeue lands
+    # mid-run however fast the machine is; the requeued run finds the file and passes straight through.
+    release = tmp_path / "release"
+    tiny = [*tiny_train_args(tiny_dataset, steps=steps, every=4), EXACT_RESUME,
+            "++callbacks.hold._target_=anchoralign.testing.hold.HoldAtStep", "++callbacks.hold.step=4",
+            f"++callbacks.hold.until={release}"]
     # ${now:} is resolved once at launch; a requeued task must land in the same job directory.
     sweep_root = tmp_path / "multirun"
     client = subprocess.Popen(
@@ -70,6 +75,7 @@ def test_multi_seed_sweep_on_slurm_resumes_a_requeued_job(cluster, tmp_path: Pat
         job0 = f"{array}_0"
         _sh("scontrol", "requeue", job0)  # what preemption does: SIGTERM, kill, back to the queue
         wait_for(lambda: _state(job0) == "PENDING", 120, f"{job0} back in the queue")
+        release.touch()
         _sh("scontrol", "update", f"JobId={job0}", "StartTime=now")  # requeued jobs wait 2 min otherwise
         out, _ = client.communicate(timeout=1800)
         assert client.returncode == 0, out[-6000:]
