@@ -13,10 +13,12 @@ seed 0, the warm-up's joint noise) read by the frozen shipped VLM, and scored on
   their first frames (< 5 % of the episode), the first fifth, and 20-40 % of the way in (the
   approach and descent, when the arm comes between the front camera and the target).
 
-A variant is `camera:scenes:steps[:width[:layer]]`: `camera` is `all` (every camera's tokens) or
+A variant is `camera:scenes:steps[:width[:layers]]`: `camera` is `all` (every camera's tokens) or
 `front` (policy.locator.camera=0), `scenes` how many of the rendered scenes it fits (in order),
-`steps` its fit steps (batch 64). Errors are target x/y distances in cm: mean, median, 90th
-percentile, and the share over 8 cm (another object pointed at).
+`steps` its fit steps (batch 64), `layers` the decoder layer pointed at, or layers joined by `+`
+(`0+1`: both layers' states side by side, policy.locator.token_layer=[0, 1]). Errors are target
+x/y distances in cm: mean, median, 90th percentile, and the share over 8 cm (another object
+pointed at).
 
 `--cache` keeps the encoded frames (8,000 scenes + the validation frames: ~1.2 GB, ~10 min to make).
 """
@@ -43,14 +45,19 @@ class Variant:
     scenes: int
     steps: int
     width: int = 64
-    layer: int = 0
+    layers: tuple[int, ...] = (0,)
 
     @classmethod
     def parse(cls, text: str) -> "Variant":
         parts = text.split(":")
-        if len(parts) < 3 or parts[0] not in ("all", "front"):
-            raise ValueError(f"a variant is camera:scenes:steps[:width[:layer]] with camera all|front, got {text!r}")
-        return cls(parts[0], *map(int, parts[1:]))
+        if not 3 <= len(parts) <= 5 or parts[0] not in ("all", "front"):
+            raise ValueError(f"a variant is camera:scenes:steps[:width[:layers]] with camera all|front, got {text!r}")
+        layers = tuple(int(v) for v in parts[4].split("+")) if len(parts) == 5 else (0,)
+        return cls(parts[0], *map(int, parts[1:4]), layers=layers)
+
+    @property
+    def layers_text(self) -> str:
+        return "+".join(map(str, self.layers))
 
 
 def encode(args) -> dict:
@@ -90,9 +97,9 @@ class _Holder(torch.nn.Module):  # what fit_locator reads: an object with a `.lo
         self.locator = locator
 
 
-def frames(raw: torch.Tensor, code: torch.Tensor, layer: int) -> CachedContexts:
+def frames(raw: torch.Tensor, code: torch.Tensor, layers: tuple[int, ...]) -> CachedContexts:
     n = raw.shape[0]
-    r = raw[:, layer:layer + 1]
+    r = raw[:, list(layers)]
     return CachedContexts(r, None, r[:, :, :1], torch.zeros(n, 8), torch.zeros(n, 1, 7),
                           torch.ones(n, 1, dtype=torch.bool), instruction=code)
 
@@ -109,15 +116,16 @@ def run_variant(d: dict, v: Variant, heldout: int, seed: int = 0) -> dict:
     if v.scenes > n - heldout:
         raise ValueError(f"variant {v} fits {v.scenes} scenes but only {n - heldout} are not held out")
     torch.manual_seed(seed)
-    cfg = LocatorConfig(token_layer=0, width=v.width, camera=0 if v.camera == "front" else None)
-    holder = _Holder(TargetLocator(d["hidden"], 1, cfg, d["num_cameras"]))
+    # frames() keeps only the variant's layers, so the locator points at that many leading layers
+    cfg = LocatorConfig(token_layer=tuple(range(len(v.layers))), width=v.width, camera=0 if v.camera == "front" else None)
+    holder = _Holder(TargetLocator(d["hidden"], len(v.layers), cfg, d["num_cameras"]))
     t0 = time.perf_counter()
-    fit_locator(holder, frames(S["raw"][:v.scenes], S["code"][:v.scenes], v.layer), S["y"][:v.scenes],
+    fit_locator(holder, frames(S["raw"][:v.scenes], S["code"][:v.scenes], v.layers), S["y"][:v.scenes],
                 HeadWarmupConfig(locator_steps=v.steps, seed=seed), progress=False)
     out = {"fit_s": time.perf_counter() - t0}
     ho = slice(n - heldout, n)
-    out["held-out scenes"] = errors(locate(holder, frames(S["raw"][ho], S["code"][ho], v.layer)), S["y"][ho])
-    pv = locate(holder, frames(V["raw"], V["code"], v.layer))
+    out["held-out scenes"] = errors(locate(holder, frames(S["raw"][ho], S["code"][ho], v.layers)), S["y"][ho])
+    pv = locate(holder, frames(V["raw"], V["code"], v.layers))
     for name, lo, hi in PHASES:
         k = (V["phase"] >= lo) & (V["phase"] < hi)
         out[name] = errors(pv[k], V["y"][k])
@@ -142,12 +150,12 @@ def main(argv=None) -> None:
         if args.cache:
             torch.save(d, args.cache)
     cols = ["held-out scenes"] + [p[0] for p in PHASES]
-    print("| pointed at | scenes fitted | steps | width | layer | fit (s) | " + " | ".join(cols) + " |")
+    print("| pointed at | scenes fitted | steps | width | layers | fit (s) | " + " | ".join(cols) + " |")
     print("|---|---:|---:|---:|---:|---:|" + "---:|" * len(cols))
     for v in variants:
         r = run_variant(d, v, args.heldout)
         cells = [f"{r[c]['mean']:.2f} / {r[c]['median']:.2f} / {r[c]['p90']:.1f} / {r[c]['over_8cm']:.0f} %" for c in cols]
-        print(f"| {v.camera} | {v.scenes} | {v.steps} | {v.width} | {v.layer} | {r['fit_s']:.0f} | " + " | ".join(cells) + " |",
+        print(f"| {v.camera} | {v.scenes} | {v.steps} | {v.width} | {v.layers_text} | {r['fit_s']:.0f} | " + " | ".join(cells) + " |",
               flush=True)
     print("cells: target x/y error in cm, mean / median / 90th percentile / share over 8 cm")
 

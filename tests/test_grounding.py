@@ -38,7 +38,7 @@ def synthetic_scenes(n: int, seed: int, d: int = 16, tokens: int = 12):
 class _Policy(torch.nn.Module):
     def __init__(self, d=16):
         super().__init__()
-        self.locator = TargetLocator(d, 1, LocatorConfig(width=32))
+        self.locator = TargetLocator(d, 1, LocatorConfig(width=32, token_layer=0))
 
 
 def test_locator_learns_to_point_and_holds_on_unseen_layouts():
@@ -69,9 +69,28 @@ def test_locator_units_and_layer_checks():
         TargetLocator(16, 4, LocatorConfig(token_layer=4))
 
 
+def test_locator_reads_its_layers_side_by_side():
+    """token_layer=[0, 2]: each token's states from layers 0 and 2 concatenated; layer 1 is not read.
+    A list from YAML becomes a tuple (the config stays hashable), and repeats are refused."""
+    from omegaconf import OmegaConf
+
+    cfg = LocatorConfig(width=8, token_layer=OmegaConf.create([0, 2]), camera=None)
+    assert cfg.token_layer == (0, 2) and cfg.layers == (0, 2) and LocatorConfig(token_layer=1).layers == (1,)
+    torch.manual_seed(0)
+    loc = TargetLocator(16, 3, cfg)
+    assert loc.norm.normalized_shape == (32,)
+    states, code = [torch.randn(2, 6, 16) for _ in range(3)], torch.randn(2, 16)
+    out = loc.read(tuple(states), code)
+    torch.testing.assert_close(out, loc(torch.cat([states[0], states[2]], -1), code))
+    torch.testing.assert_close(loc.read((states[0], torch.randn(2, 6, 16), states[2]), code), out)
+    assert (loc.read((states[0], states[1], torch.randn(2, 6, 16)), code) - out).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="distinct layers"):
+        LocatorConfig(token_layer=[0, 0])
+
+
 def test_camera_pointing_reads_only_that_cameras_tokens():
     torch.manual_seed(0)
-    loc = TargetLocator(16, 1, LocatorConfig(width=8, camera=1), num_cameras=2)
+    loc = TargetLocator(16, 1, LocatorConfig(width=8, camera=1, token_layer=0), num_cameras=2)
     v, code = torch.randn(3, 12, 16), torch.randn(3, 16)
     out = loc(v, code)
     other = v.clone()
@@ -83,7 +102,7 @@ def test_camera_pointing_reads_only_that_cameras_tokens():
     with pytest.raises(ValueError, match="11 vision tokens, not a multiple of the 2 cameras"):
         loc(torch.randn(1, 11, 16), code[:1])
     with pytest.raises(ValueError, match="camera=2 but the backbone has 2 camera"):
-        TargetLocator(16, 1, LocatorConfig(camera=2), num_cameras=2)
+        TargetLocator(16, 1, LocatorConfig(camera=2, token_layer=0), num_cameras=2)
     with pytest.raises(ValueError, match="read_at must be one of"):
         LocatorConfig(read_at="sometimes")
 

@@ -84,6 +84,7 @@ class StepShape:
     locator_width: int = 0  # the policy's target locator (models/grounding.py); 0: none
     locator_cameras: int = 0  # the cameras whose vision tokens it points at in a training step; 0: it is not
     # run per step (read_at: first: the step reads its episode's answer from a table)
+    locator_layers: int = 1  # decoder layers whose states it reads side by side (policy.locator.token_layer)
 
     @property
     def patches(self) -> int:
@@ -229,13 +230,13 @@ def step_flops(s: StepShape, align_trains: bool = False) -> Flops:
     f.add("head", *linear(B * K, h.dim, s.action_dim, "full", in_grad=True))  # fc2
     if s.locator_width and s.locator_cameras:
         # The target locator: frozen in finetuning and reading stop-gradient states (forward only).
-        w, Nr = s.locator_width, Nr * s.locator_cameras // s.cameras
-        f.add("locator", *linear(B * Nr, d.hidden, w, "frozen", in_grad=False, out_grad=False))  # key
+        w, Nr, dv = s.locator_width, Nr * s.locator_cameras // s.cameras, d.hidden * s.locator_layers
+        f.add("locator", *linear(B * Nr, dv, w, "frozen", in_grad=False, out_grad=False))  # key
         f.add("locator", *linear(B, d.hidden, w, "frozen", in_grad=False, out_grad=False))  # code
         f.add("locator", *linear(B, w, w, "frozen", in_grad=False, out_grad=False))
         f.add("locator", 2.0 * B * Nr * w)  # token scores: key . code
-        f.add("locator", *linear(B * Nr, d.hidden, 1, "frozen", in_grad=False, out_grad=False))  # plate score
-        f.add("locator", *linear(B * Nr, d.hidden, w, "frozen", in_grad=False, out_grad=False))  # position
+        f.add("locator", *linear(B * Nr, dv, 1, "frozen", in_grad=False, out_grad=False))  # plate score
+        f.add("locator", *linear(B * Nr, dv, w, "frozen", in_grad=False, out_grad=False))  # position
         f.add("locator", *linear(B * Nr, w, 2, "frozen", in_grad=False, out_grad=False))
         f.add("locator", 2 * 2.0 * B * Nr * 2)  # the two score-weighted means of the positions
         f.add("locator", *linear(B, d.hidden, w, "frozen", in_grad=False, out_grad=False))  # height
@@ -314,6 +315,7 @@ def shape_of(policy, batch: int, text_tokens: int) -> StepShape:
         locator_width=0 if policy.locator is None else int(policy.locator.cfg.width),
         locator_cameras=0 if policy.locator is None or policy.reads_locator_once else
         (bb.num_cameras if policy.locator.cfg.camera is None else 1),
+        locator_layers=1 if policy.locator is None else len(policy.locator.cfg.layers),
     )
 
 

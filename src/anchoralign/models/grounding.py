@@ -45,7 +45,9 @@ READ_AT = ("first", "every")
 
 @dataclass(frozen=True)
 class LocatorConfig:
-    token_layer: int = 0  # decoder layer whose vision states are pointed at (0: the first; towers' features, barely mixed)
+    # decoder layer(s) whose vision states are pointed at, concatenated per token (0: the first, the
+    # towers' features barely mixed; [0, 1]: the first two, which pointed 0.1-0.5 cm closer, measured)
+    token_layer: int | tuple[int, ...] = (0, 1)
     width: int = 64
     # the camera whose vision tokens are pointed at (index into the backbone's cameras; null: all). The
     # front camera is fixed to the table, so where a token sits says where its object is; the wrist
@@ -56,7 +58,16 @@ class LocatorConfig:
     # "every" = on every observation. Mid-episode the arm hides the target from the front camera.
     read_at: str = "first"
 
+    @property
+    def layers(self) -> tuple[int, ...]:
+        t = self.token_layer
+        return (int(t),) if isinstance(t, int) else tuple(int(v) for v in t)
+
     def __post_init__(self):
+        if not isinstance(self.token_layer, int):  # a list from YAML/JSON: kept hashable and comparable
+            object.__setattr__(self, "token_layer", tuple(int(v) for v in self.token_layer))
+            if not self.token_layer or len(set(self.token_layer)) != len(self.token_layer):
+                raise ValueError(f"policy.locator.token_layer: a layer or a list of distinct layers, got {list(self.token_layer)}")
         if int(self.width) < 1:
             raise ValueError(f"policy.locator.width must be >= 1, got {self.width}")
         if self.read_at not in READ_AT:
@@ -76,27 +87,29 @@ class TargetLocator(nn.Module):
 
     def __init__(self, hidden_size: int, num_layers: int, cfg: LocatorConfig, num_cameras: int = 1):
         super().__init__()
-        v = int(cfg.token_layer)
-        if not -num_layers <= v < num_layers:
-            raise ValueError(f"policy.locator.token_layer={v} is not a decoder layer of this backbone "
-                             f"({num_layers} layers: 0..{num_layers - 1}, or negative from the end)")
+        for v in cfg.layers:
+            if not -num_layers <= v < num_layers:
+                raise ValueError(f"policy.locator.token_layer={v} is not a decoder layer of this backbone "
+                                 f"({num_layers} layers: 0..{num_layers - 1}, or negative from the end)")
         if cfg.camera is not None and not int(cfg.camera) < int(num_cameras):
             raise ValueError(f"policy.locator.camera={cfg.camera} but the backbone has {num_cameras} camera(s): "
                              f"use 0..{num_cameras - 1}, or null for all")
         self.cfg = cfg
         self.num_cameras = int(num_cameras)
         d, w = int(hidden_size), int(cfg.width)
-        self.norm = nn.LayerNorm(d)
-        self.key = nn.Linear(d, w)
+        dv = d * len(cfg.layers)  # a token's states from each pointed-at layer, side by side
+        self.norm = nn.LayerNorm(dv)
+        self.key = nn.Linear(dv, w)
         # no LayerNorm on the code's input: the mean embedding's scale and offset carry the words
         # (a LayerNorm there cost 2.8 -> 11 cm held out, measured on action-query states)
         self.code = nn.Sequential(nn.Linear(d, w), nn.GELU(), nn.Linear(w, w))
-        self.plate_score = nn.Linear(d, 1)
-        self.position = nn.Sequential(nn.Linear(d, w), nn.GELU(), nn.Linear(w, 2))
+        self.plate_score = nn.Linear(dv, 1)
+        self.position = nn.Sequential(nn.Linear(dv, w), nn.GELU(), nn.Linear(w, 2))
         self.height = nn.Sequential(nn.Linear(d, w), nn.GELU(), nn.Linear(w, 1))
 
     def forward(self, vision: torch.Tensor, instruction: torch.Tensor, vision_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """`vision`: every camera's vision tokens, camera-major (the policy's `raw_features: vision`)."""
+        """`vision`: every camera's vision tokens, camera-major (the policy's `raw_features: vision`), each
+        token's states from the config's layers concatenated (`read` and `CachedContexts.locator_inputs` do it)."""
         if self.cfg.camera is not None:
             n = vision.shape[1] // self.num_cameras
             if n * self.num_cameras != vision.shape[1]:
@@ -119,7 +132,7 @@ class TargetLocator(nn.Module):
 
     def read(self, raw_states, instruction: torch.Tensor, raw_mask=None) -> torch.Tensor:
         """From per-layer vision states (a HeadContext's tuple, or a cache's [N, L, ...] stack unbound on dim 1)."""
-        return self.forward(raw_states[self.cfg.token_layer], instruction, raw_mask)
+        return self.forward(torch.cat([raw_states[v] for v in self.cfg.layers], -1), instruction, raw_mask)
 
 
 def locator_loss(pred: torch.Tensor, target_m: torch.Tensor) -> torch.Tensor:

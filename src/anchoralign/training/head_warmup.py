@@ -89,10 +89,11 @@ class CachedContexts:
     def __len__(self) -> int:
         return int(self.raw.shape[0])
 
-    def locator_inputs(self, idx, layer: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """(vision states of decoder layer `layer` as float, instruction codes, mask) of frames `idx`: what
-        TargetLocator.forward reads; only that layer leaves fp16."""
-        return (self.raw[idx, layer].float(), self.instruction[idx],
+    def locator_inputs(self, idx, layers: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(vision states of decoder `layers`, concatenated per token, as float; instruction codes; mask) of
+        frames `idx`: what TargetLocator.forward reads; only those layers leave fp16."""
+        raw = self.raw[idx]
+        return (torch.cat([raw[:, v].float() for v in layers], -1), self.instruction[idx],
                 None if self.raw_mask is None else self.raw_mask[idx])
 
     def context(self, idx: torch.Tensor, policy) -> HeadContext:
@@ -206,7 +207,7 @@ def locate(policy, data: CachedContexts, batch: int = 256, idx: torch.Tensor | N
     was = loc.training
     loc.eval()
     try:
-        out = [loc(*data.locator_inputs(idx[s:s + batch], loc.cfg.token_layer)) for s in range(0, len(idx), batch)]
+        out = [loc(*data.locator_inputs(idx[s:s + batch], loc.cfg.layers)) for s in range(0, len(idx), batch)]
     finally:
         loc.train(was)
     return torch.cat(out)
@@ -244,7 +245,7 @@ def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, pro
     bar = tqdm(range(steps), desc="locator warm-up", unit="step", disable=not progress)
     for step in bar:
         idx = torch.randint(0, n_fit, (int(cfg.locator_batch_size),), generator=g)
-        pred = loc(*scenes.locator_inputs(idx, loc.cfg.token_layer))
+        pred = loc(*scenes.locator_inputs(idx, loc.cfg.layers))
         loss = locator_loss(pred, targets_m[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
