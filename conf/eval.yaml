@@ -15,6 +15,8 @@ alignment: true         # ask the policy's language head the diagnostic question
 start_method: spawn     # spawn | forkserver (workers > 1)
 device: cpu
 tensorboard: true
+num_threads: 1          # torch intra-op threads of this process (= train.py's; rollout workers use 1 each). Two threads on
+                        # 2 shared cores beside one busy process: 0.17 s per policy query where one took 0.05 s (measured)
 
 hydra:
   run:

@@ -57,7 +57,7 @@ class FakeEnv:
 
 
 class FakeExpert:
-    def __init__(self, env):
+    def __init__(self, env, **kwargs):
         self.env = env
 
     def act(self, obs):
@@ -168,12 +168,28 @@ def test_stale_temp_dir_of_a_killed_writer_is_removed(tmp_path):
 def test_worker_processes_collect_the_same_dataset(tmp_path):
     """workers=2 runs the expert in spawned processes; the kept episodes, their order and contents are
     those of the in-process collection (each episode depends on its seed only)."""
-    one = collect_demos(n_episodes=2, out=tmp_path / "one", seed=0, image_size=32, progress=False)
-    two = collect_demos(n_episodes=2, out=tmp_path / "two", seed=0, image_size=32, progress=False, workers=2)
+    # aim_noise reaches the workers' experts too (their demos equal the in-process ones, not the clean ones)
+    one = collect_demos(n_episodes=2, out=tmp_path / "one", seed=0, image_size=32, progress=False, aim_noise=0.03)
+    two = collect_demos(n_episodes=2, out=tmp_path / "two", seed=0, image_size=32, progress=False, workers=2,
+                        aim_noise=0.03)
+    clean = collect_demos(n_episodes=2, out=tmp_path / "clean", seed=0, image_size=32, progress=False)
     assert one.kept_seeds == two.kept_seeds and one.frames == two.frames
-    a, b = LeRobotSource(tmp_path / "one"), LeRobotSource(tmp_path / "two")
+    assert one.aim_noise == 0.03 and json.loads((tmp_path / "two" / SUMMARY_FILE).read_text())["aim_noise"] == 0.03
+    a, b, c = LeRobotSource(tmp_path / "one"), LeRobotSource(tmp_path / "two"), LeRobotSource(tmp_path / "clean")
     for e in range(2):
         assert a.instruction(e) == b.instruction(e)
         np.testing.assert_array_equal(a.actions(e), b.actions(e))
+    assert not np.array_equal(a.actions(1), c.actions(1))  # episode 1's seed draws a 2.7 cm hover offset
     with pytest.raises(CollectConfigError, match="workers must be a positive integer"):
         collect_demos(n_episodes=1, out=tmp_path / "bad", workers=0)
+    for bad in (-0.01, 0.5, "0.02"):
+        with pytest.raises(CollectConfigError, match="aim_noise is the expert's hover offset"):
+            collect_demos(n_episodes=1, out=tmp_path / "bad", aim_noise=bad)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_aim_noise_is_refused_for_meta_world():
+    from anchoralign.data.collect import run_collect
+
+    with pytest.raises(CollectConfigError, match="Meta-World's experts have none"):
+        run_collect({"benchmark": {"name": "metaworld"}, "n_episodes": 1, "aim_noise": 0.02})

@@ -1,6 +1,7 @@
 """AnchorAlignDataModule over a synthetic LeRobot v3 dataset: split, chunks, normalisation, workers."""
 
 import functools
+import json
 
 import numpy as np
 import pytest
@@ -168,6 +169,16 @@ def test_prepare_data_collects_when_absent(tmp_path, monkeypatch):
     assert len(calls) == 1
     dm.setup("fit")
     assert dm.source.num_episodes == 2
+    # a dataset whose summary says another recipe is refused before anything reads it
+    from anchoralign.data.collect import SUMMARY_FILE
+
+    (tmp_path / "tt" / SUMMARY_FILE).write_text(json.dumps({"kind": "demos", "seed": 3, "image_size": 16}))
+    _dm(tmp_path / "tt", collect={"n_episodes": 2, "seed": 3, "image_size": 16, "aim_noise": 0.0}).prepare_data()
+    with pytest.raises(ValueError, match=r"collected with aim_noise=0.0 \(data.collect.aim_noise=0.02\)"):
+        _dm(tmp_path / "tt", collect={"seed": 3, "aim_noise": 0.02}).prepare_data()
+    with pytest.raises(ValueError, match=r"seed=3 \(data.collect.seed=4\).*delete that folder"):
+        _dm(tmp_path / "tt", collect={"seed": 4}).prepare_data()
+    assert len(calls) == 1
 
 
 def test_every_format_gives_the_same_batch_schema(ds, tmp_path, conf_dir, monkeypatch):

@@ -60,6 +60,28 @@ def test_bad_input_fails_before_rollout(conf_dir, tmp_path, monkeypatch, overrid
     assert not list(tmp_path.rglob("results.json"))
 
 
+def test_eval_runs_on_its_num_threads(conf_dir, tmp_path, monkeypatch):
+    """eval.py sets torch's threads (conf/eval.yaml num_threads: 1) before any model is built: in-process
+    rollouts on 2 busy cores ran ~3.5x slower per policy query on torch's default 2 threads."""
+    import torch
+
+    from anchoralign.evaluation import run, vqa
+
+    before = torch.get_num_threads()
+    seen = {}
+    monkeypatch.setattr(vqa, "run_vqa_benchmark", lambda cfg: seen.setdefault("threads", torch.get_num_threads()))
+    try:
+        torch.set_num_threads(2)
+        run.main(_cfg(conf_dir, tmp_path, "benchmark=vqa"))
+        assert seen["threads"] == 1
+        seen.clear()
+        torch.set_num_threads(2)
+        run.main(_cfg(conf_dir, tmp_path, "benchmark=vqa", "num_threads=null"))  # null: torch's own
+        assert seen["threads"] == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_vqa_dispatches_to_its_runner(conf_dir, tmp_path, monkeypatch):
     from anchoralign.evaluation import run, vqa
 

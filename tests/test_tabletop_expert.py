@@ -68,3 +68,35 @@ def test_expert_solves_heldout_targets():
     finally:
         e.close()
     assert np.mean(results) >= 0.9
+
+
+def test_aim_noise_hovers_off_target_then_corrects_and_still_succeeds(env):
+    """aim_noise: the first hover point is off the target by the seed's offset; the expert reaches it,
+    moves to above the true target, descends there and solves the scene. Same seed, same offset."""
+    seed, noise = 5, 0.03  # collection passes the episode's seed; this one draws a 4.6 cm offset
+    ex = ScriptedExpert(env, aim_noise=noise, seed=seed)
+    offset = ex._aim.copy()
+    assert np.linalg.norm(offset) == pytest.approx(0.0464, abs=1e-3)
+    np.testing.assert_array_equal(ScriptedExpert(env, aim_noise=noise, seed=seed)._aim, offset)
+    assert not np.array_equal(ScriptedExpert(env, aim_noise=noise, seed=seed + 1)._aim, offset)
+    obs = env.reset(0)
+    target = env.object_pos(env.scene.target)[:2].copy()
+    closest_off, corrected_at, success = np.inf, None, False
+    for t in range(150):
+        a = ex.act(obs)
+        if ex.phase_name == "approach" and corrected_at is None:
+            closest_off = min(closest_off, float(np.linalg.norm(env.eef_pos[:2] - (target + offset))))
+            if not ex._aim.any():
+                corrected_at = t
+        if ex.phase_name == "descend":
+            break
+        obs, success, done, _ = env.step(a)
+    assert corrected_at is not None and closest_off < 0.012, (corrected_at, closest_off)
+    assert np.linalg.norm(env.eef_pos[:2] - target) < 0.012  # it descends above the true target
+    for _ in range(150 - t):
+        obs, success, done, _ = env.step(ex.act(obs))
+        if done:
+            break
+    assert success, env.scene.instruction
+    with pytest.raises(ValueError, match="aim_noise"):
+        ScriptedExpert(env, aim_noise=-0.01)

@@ -32,10 +32,15 @@ augment:                   # VLA-Adapter's, less its random crop; train split on
   contrast: [0.8, 1.2]
   saturation: [0.8, 1.2]
   hue: 0.05
-collect:                   # used only when root holds no dataset
+collect:                   # used only when root holds no dataset (one collected with another seed,
+                           # image_size or aim_noise is refused, with what to do)
   # BC with the true object positions reaches 76 % on `tabletop` from 50 demos, 90 % from 100
   # (python -m experiments.privileged_bc): 50 would cap any policy below the 80 % target.
   n_episodes: 100
   seed: 0
   image_size: 128          # = the tiny VLM's input size
   workers: 2               # expert processes
+  # > 0: the expert first hovers off the target by N(0, aim_noise) m per axis, then corrects there
+  # (demos of the correction a policy off by its locator's error needs). 0.02 with the default
+  # recipe: 14/50 at benchmark seed 0, where clean demos gave 13/50 (experiments/README.md)
+  aim_noise: 0.0

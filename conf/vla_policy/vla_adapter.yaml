@@ -11,7 +11,8 @@ use_proprio: true
 # head beside the proprio. It reads stop-gradient states, so no arm's backbone trains through it.
 # Tabletop worlds only: `policy.locator=null` for data of another world (LIBERO, your own).
 locator:
-  token_layer: [0, 1]   # the first two decoder layers' vision states side by side (0 alone: 0.1-0.5 cm further off; the last layer's 3-4x worse)
+  token_layer: 0        # the first decoder layer's vision states (the last layer's pointed 3-4x worse; [0, 1] side by side
+                        # needs more scenes: 2.40 cm from 7,200, 11.7 cm from 2,700, where layer 0 gives 2.54 / ~2.5)
   width: 64
   camera: 0             # point at the front camera's tokens (fixed to the table); null: every camera's
   read_at: first        # read on the episode's first observation and kept (mid-episode the arm hides the target); every

@@ -35,7 +35,7 @@ SUMMARY_FILE = "collect_summary.json"
 KINDS = ("demos", "vqa")
 # Keys `conf/collect.yaml` defines; anything else (e.g. added with `+key=`) is a typo.
 CONFIG_KEYS = {"kind", "benchmark", "n_episodes", "n_scenes", "out", "seed", "image_size", "overwrite", "max_steps",
-               "max_tries", "heldout_fraction", "codec", "crf", "progress", "workers"}
+               "max_tries", "heldout_fraction", "codec", "crf", "progress", "workers", "aim_noise"}
 EPISODE_SEED_STRIDE = 1_000_003
 
 
@@ -50,12 +50,13 @@ class ExpertEpisode:
     images: dict[str, np.ndarray]  # camera -> [T, H, W, 3] uint8; empty with keep_images=False
 
 
-def run_expert_episode(env, ep_seed: int, keep_images: bool = True) -> ExpertEpisode:
-    """Reset `env` (a TabletopEnv) to `ep_seed` and let the scripted expert act until the episode ends."""
+def run_expert_episode(env, ep_seed: int, keep_images: bool = True, aim_noise: float = 0.0) -> ExpertEpisode:
+    """Reset `env` (a TabletopEnv) to `ep_seed` and let the scripted expert act until the episode ends
+    (`aim_noise`: ScriptedExpert's off-target first hover point, drawn from the episode's seed)."""
     from anchoralign.sim.tabletop import ScriptedExpert
 
     obs = env.reset(ep_seed)
-    expert = ScriptedExpert(env)
+    expert = ScriptedExpert(env, aim_noise=aim_noise, seed=ep_seed)
     imgs: dict[str, list[np.ndarray]] = {c: [] for c in env.cfg.cameras} if keep_images else {}
     states, actions = [], []
     success = done = False
@@ -89,6 +90,7 @@ class CollectSummary:
     image_size: int
     kept_seeds: list[int] = field(default_factory=list)
     mean_episode_length: float = 0.0
+    aim_noise: float = 0.0  # the expert's hover offset (m per axis; 0: straight to the target)
 
     def table(self) -> str:
         rows = [("episodes tried", self.episodes_tried), ("episodes kept", self.episodes_kept),
@@ -133,36 +135,38 @@ def _positive_int(name: str, v: Any) -> int:
 
 
 _WORKER_ENV = None  # one env per collection worker process (spawned; MuJoCo contexts do not fork)
+_WORKER_AIM_NOISE = 0.0
 
 
-def _worker_init(image_size: int, max_steps: int) -> None:
-    global _WORKER_ENV
+def _worker_init(image_size: int, max_steps: int, aim_noise: float = 0.0) -> None:
+    global _WORKER_ENV, _WORKER_AIM_NOISE
     import torch
 
     torch.set_num_threads(1)
     from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
 
     _WORKER_ENV = TabletopEnv(TabletopConfig(image_size=image_size, max_steps=max_steps, split="train"))
+    _WORKER_AIM_NOISE = float(aim_noise)
 
 
 def _worker_episode(ep_seed: int) -> tuple[ExpertEpisode, str]:
-    ep = run_expert_episode(_WORKER_ENV, ep_seed)
+    ep = run_expert_episode(_WORKER_ENV, ep_seed, aim_noise=_WORKER_AIM_NOISE)
     return ep, _WORKER_ENV.instruction
 
 
-def _episodes_in_order(env, seeds, workers: int, image_size: int, max_steps: int):
+def _episodes_in_order(env, seeds, workers: int, image_size: int, max_steps: int, aim_noise: float = 0.0):
     """(seed, episode, instruction) for `seeds` in order: here, or from `workers` processes that run
     ahead (each episode depends on its seed only, so the dataset is the same whatever `workers` is)."""
     if workers <= 1:
         for sd in seeds:
-            ep = run_expert_episode(env, sd)
+            ep = run_expert_episode(env, sd, aim_noise=aim_noise)
             yield sd, ep, env.instruction
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                             initargs=(image_size, max_steps)) as pool:
+                             initargs=(image_size, max_steps, aim_noise)) as pool:
         pending: list = []
         it = iter(seeds)
         for sd in it:  # keep 2 episodes per worker in flight, consume in seed order
@@ -179,11 +183,13 @@ def _episodes_in_order(env, seeds, workers: int, image_size: int, max_steps: int
 
 def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
                   overwrite: bool = False, max_steps: int = 150, max_tries: int | None = None,
-                  codec: str = "av1", crf: int = 20, progress: bool = True, workers: int = 1) -> CollectSummary:
+                  codec: str = "av1", crf: int = 20, progress: bool = True, workers: int = 1,
+                  aim_noise: float = 0.0) -> CollectSummary:
     """Run the scripted expert and write its successful episodes as a LeRobot v3.0 dataset.
 
     `workers` > 1 runs the expert in that many processes (the parent encodes and writes); the kept
-    episodes are the first `n_episodes` successes in seed order either way."""
+    episodes are the first `n_episodes` successes in seed order either way. `aim_noise` (m, per axis):
+    the expert first hovers off the target by that much and corrects (sim/tabletop/expert.py)."""
     n_episodes = _positive_int("n_episodes", n_episodes)
     workers = _positive_int("workers", workers)
     image_size = _positive_int("image_size", image_size)
@@ -193,6 +199,9 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
         raise CollectConfigError(f"max_tries={max_tries} < n_episodes={n_episodes}: raise max_tries or leave it null")
     if codec not in ("av1", "h264"):
         raise CollectConfigError(f"codec={codec!r}: use codec=av1 or codec=h264")
+    if isinstance(aim_noise, bool) or not isinstance(aim_noise, (int, float)) or not 0 <= aim_noise <= 0.1:
+        raise CollectConfigError(f"aim_noise is the expert's hover offset in metres per axis, 0 to 0.1; got "
+                                 f"{aim_noise!r}: set e.g. aim_noise=0.02")
     path = check_output_dir(out, overwrite)
 
     # Heavy imports only now: bad input above fails in milliseconds.
@@ -215,7 +224,7 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
         with LeRobotWriter(path, cams, fps=env_cfg.control_freq, codec=codec, crf=crf, overwrite=overwrite) as w, \
                 tqdm(total=n_episodes, desc="collect demos", unit="ep", disable=not progress) as bar:
             t0 = time.perf_counter()
-            for ep_seed, ep, instruction in _episodes_in_order(env, seeds, workers, image_size, max_steps):
+            for ep_seed, ep, instruction in _episodes_in_order(env, seeds, workers, image_size, max_steps, float(aim_noise)):
                 tried += 1
                 steps += len(ep.actions)
                 sim_time += time.perf_counter() - t0
@@ -241,7 +250,7 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
         kind="demos", out=str(path), episodes_tried=tried, episodes_kept=kept,
         expert_success_rate=kept / tried, frames=frames, wall_time_s=time.perf_counter() - t_start,
         env_steps=steps, env_steps_per_s=steps / max(sim_time, 1e-9), seed=int(seed), image_size=image_size,
-        kept_seeds=kept_seeds, mean_episode_length=frames / kept)
+        kept_seeds=kept_seeds, mean_episode_length=frames / kept, aim_noise=float(aim_noise))
     (path / SUMMARY_FILE).write_text(json.dumps(asdict(summary), indent=2))
     return summary
 
@@ -354,6 +363,9 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
         raise CollectConfigError(f"benchmark={name!r}: demos come from benchmark=tabletop (the embedded world) "
                                  "or benchmark=metaworld (Meta-World's scripted experts)")
     if name == "metaworld":
+        if cfg.get("aim_noise"):
+            raise CollectConfigError("aim_noise is the tabletop expert's (sim/tabletop/expert.py): Meta-World's "
+                                     "experts have none; drop aim_noise")
         if kind != "demos":
             raise CollectConfigError("benchmark=metaworld collects action demos only: drop kind=vqa")
         env = dict(bench.get("env") or {})
@@ -370,7 +382,8 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
                           image_size=cfg.get("image_size", 64), overwrite=bool(cfg.get("overwrite", False)),
                           max_steps=cfg.get("max_steps", 150), max_tries=cfg.get("max_tries"),
                           codec=cfg.get("codec", "av1"), crf=cfg.get("crf", 20),
-                          progress=bool(cfg.get("progress", True)), workers=cfg.get("workers", 1))
+                          progress=bool(cfg.get("progress", True)), workers=cfg.get("workers", 1),
+                          aim_noise=cfg.get("aim_noise", 0.0))
         print(s.table())
         return s
     if kind == "vqa":

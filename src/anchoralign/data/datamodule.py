@@ -145,13 +145,41 @@ class AnchorAlignDataModule(pl.LightningDataModule):
         self.val_set: ChunkDataset | None = None
 
     # ------------------------------------------------------------------ hooks
+    # collect_demos options that change what the demos are; a dataset collected with other values is stale
+    RECIPE_KEYS = {"seed": 0, "image_size": None, "aim_noise": 0.0}  # the summary's value when it lacks the key
+
     def prepare_data(self) -> None:
-        if self.collect_kwargs is None or (self.root / "meta" / "info.json").is_file():
+        if self.collect_kwargs is None:
+            return
+        if (self.root / "meta" / "info.json").is_file():
+            self._check_collected_recipe()
             return
         from anchoralign.data.collect import collect_demos
 
         log.info("no dataset at %s: collecting the embedded tabletop demos there", self.root)
         collect_demos(out=self.root, **self.collect_kwargs)
+
+    def _check_collected_recipe(self) -> None:
+        """The dataset at root was collected by `collect_demos` (its summary says so): with the options
+        `data.collect` asks for? Training on demos of another recipe would pass silently otherwise."""
+        import json
+
+        from anchoralign.data.collect import SUMMARY_FILE
+
+        path = self.root / SUMMARY_FILE
+        if not path.is_file():
+            return  # not collected here (a converted or downloaded dataset): nothing to compare
+        summary = json.loads(path.read_text())
+        if summary.get("kind", "demos") != "demos":
+            return
+        diff = {k: (summary.get(k, d), self.collect_kwargs[k]) for k, d in self.RECIPE_KEYS.items()
+                if self.collect_kwargs.get(k) is not None and summary.get(k, d) is not None
+                and float(summary.get(k, d)) != float(self.collect_kwargs[k])}
+        if diff:
+            said = ", ".join(f"{k}={have} (data.collect.{k}={want})" for k, (have, want) in diff.items())
+            raise ValueError(f"the demos at {self.root} were collected with {said}: delete that folder to have "
+                             "them collected again with data.collect's options, set data.collect to match, or "
+                             "point data.root at another folder")
 
     def setup(self, stage: str | None = None) -> None:
         if self.source is None:

@@ -30,6 +30,10 @@ def main(cfg: Any) -> Results | Any:
     from omegaconf import OmegaConf
 
     bench_cfg = cfg.benchmark
+    if cfg.get("num_threads"):  # before any model is built: in-process rollouts (workers=1) run on this process's
+        import torch
+
+        torch.set_num_threads(int(cfg.get("num_threads")))
     runner = _custom_runner(bench_cfg)
     if runner is not None:  # e.g. benchmark=vqa: VQA retention (evaluation/vqa.py)
         return runner(cfg)

@@ -46,8 +46,9 @@ READ_AT = ("first", "every")
 @dataclass(frozen=True)
 class LocatorConfig:
     # decoder layer(s) whose vision states are pointed at, concatenated per token (0: the first, the
-    # towers' features barely mixed; [0, 1]: the first two, which pointed 0.1-0.5 cm closer, measured)
-    token_layer: int | tuple[int, ...] = (0, 1)
+    # towers' features barely mixed). [0, 1] pointed 0.1 cm closer from 7,200 scenes, and learnt the
+    # layouts (11.7 cm held out) from the default's 2,700: layer 1's tokens have seen the whole image.
+    token_layer: int | tuple[int, ...] = 0
     width: int = 64
     # the camera whose vision tokens are pointed at (index into the backbone's cameras; null: all). The
     # front camera is fixed to the table, so where a token sits says where its object is; the wrist

@@ -3,8 +3,14 @@
 Phases: approach (above the target, gripper turned to the grasp yaw) -> descend -> close ->
 lift -> carry (above the plate) -> lower -> release -> retreat. Each phase moves the OSC goal
 towards a waypoint with a proportional step; it advances when the waypoint is reached or after a
-per-phase step budget, so an episode never stalls. Purely a function of the sim state, hence
-deterministic for a given seed.
+per-phase step budget, so an episode never stalls. Purely a function of the sim state (and of
+`seed` when `aim_noise` > 0), hence deterministic for a given seed.
+
+`aim_noise` (m, per axis): the approach first heads for a hover point off the target by a random
+offset, and on reaching it corrects to above the true target before descending. A policy that reads
+the target's position from pixels arrives off by its perception error (a few cm here) and descends
+there; clean demos never show it a gripper hovering off the target, so it never learns to correct.
+These demos do: the correction is labelled by the expert, and the wrist camera sees the offset.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ MUG_CLEAR = 0.9  # rad between the finger-closing axis and the mug handle
 CARRY_SPEED = 0.7  # translation action limit while holding the object (fast carries let it slip)
 ROT_SPEED = 0.6  # rotation action limit
 PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+AIM_BUDGET = 20  # extra approach steps for the correction when aim_noise > 0
 BUDGET = {"approach": 30, "descend": 20, "close": 8, "lift": 20, "carry": 30, "lower": 20, "release": 6, "retreat": 200}
 
 
@@ -53,15 +60,21 @@ class ScriptedExpert:
 
     chunk_size = 1
 
-    def __init__(self, env, pos_gain: float = 1.0, rot_gain: float = 1.0):
+    def __init__(self, env, pos_gain: float = 1.0, rot_gain: float = 1.0, aim_noise: float = 0.0, seed: int = 0):
+        if not aim_noise >= 0:
+            raise ValueError(f"ScriptedExpert: aim_noise is a distance in metres >= 0, got {aim_noise}")
         self.env = env
         self.pos_gain, self.rot_gain = pos_gain, rot_gain
+        self.aim_noise, self.seed = float(aim_noise), int(seed)
         self.reset()
 
     def reset(self) -> None:
         self.phase = 0
         self.phase_steps = 0
         self._yaw: float | None = None
+        # the approach's first hover point is off the target by this much (x, y), until reached
+        rng = np.random.default_rng(self.seed)
+        self._aim = rng.normal(0.0, self.aim_noise, 2) if self.aim_noise > 0 else np.zeros(2)
 
     @property
     def phase_name(self) -> str:
@@ -107,8 +120,11 @@ class ScriptedExpert:
             name = PHASES[self.phase]
             grip = 1.0 if name in ("close", "lift", "carry", "lower") else 0.0
             if name == "approach":
-                goal = np.array([opos[0], opos[1], HOVER_Z])
+                goal = np.array([opos[0] + self._aim[0], opos[1] + self._aim[1], HOVER_Z])
                 done = np.linalg.norm(goal[:2] - eef[:2]) < 0.01 and abs(goal[2] - eef[2]) < 0.03
+                if done and self._aim.any():  # at the off-target hover point: now correct to the target
+                    self._aim = np.zeros(2)
+                    continue
             elif name == "descend":
                 goal = np.array([opos[0], opos[1], TABLE_TOP_Z + grasp_h])
                 done = np.linalg.norm(goal - eef) < 0.008
@@ -130,7 +146,8 @@ class ScriptedExpert:
             else:  # retreat
                 goal = np.array([eef[0], eef[1], CARRY_Z])
                 done = False
-            if done or self.phase_steps >= BUDGET[name]:
+            budget = BUDGET[name] + (AIM_BUDGET if name == "approach" and self.aim_noise > 0 else 0)
+            if done or self.phase_steps >= budget:
                 if self.phase < len(PHASES) - 1:
                     self._advance()
                     continue
