@@ -180,7 +180,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--chunk-size", type=int, default=8)
     ap.add_argument("--replan-every", type=int, default=None, help="default: execute each chunk open-loop")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="the demos' and the fit's seed")
+    ap.add_argument("--eval-seed", type=int, default=None, help="the benchmark's scene seed (default: its own, 0)")
     ap.add_argument("--noise-cm", default="0",
                     help="comma-separated perception errors to test: a fixed per-episode offset of the target's and "
                          "the plate's x/y with this RMS length (cm); each is rolled out with the largest demo count's MLP")
@@ -197,7 +198,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         model, l1 = fit(demos.first(n), chunk_size=args.chunk_size, steps=args.steps, seed=args.seed)
         res = evaluate(factory_for(model), "tabletop", episodes=args.episodes, workers=args.workers,
                        replan_every=args.replan_every, progress=True, checkpoint_name=f"privileged_bc_{n}",
-                       measure_alignment=False)
+                       measure_alignment=False, seed=args.eval_seed)
         rows.append({"demos": n, "frames": int((demos.episode < n).sum()), "train_l1": l1,
                      "success": float(res.summary["pooled"]), "episodes": args.episodes,
                      "wall_s": time.perf_counter() - t0})
@@ -205,7 +206,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for cm in noises:
         res = evaluate(factory_for(model, cm), "tabletop", episodes=args.episodes, workers=args.workers,
                        replan_every=args.replan_every, progress=True, checkpoint_name=f"privileged_bc_{n}_noise{cm:g}",
-                       measure_alignment=False)
+                       measure_alignment=False, seed=args.eval_seed)
         rows.append({"demos": n, "noise_cm": cm, "frames": rows[-1]["frames"], "train_l1": l1,
                      "success": float(res.summary["pooled"]), "episodes": args.episodes})
     replan = f"replan every {args.replan_every}" if args.replan_every else f"open-loop chunks of {args.chunk_size}"

@@ -42,5 +42,5 @@ collect:                   # used only when root holds no dataset (one collected
   workers: 2               # expert processes
   # > 0: the expert first hovers off the target by N(0, aim_noise) m per axis, then corrects there
   # (demos of the correction a policy off by its locator's error needs). 0.02 with the default
-  # recipe: 14/50 at benchmark seed 0, where clean demos gave 13/50 (experiments/README.md)
+  # recipe: 14/50 and 21/100 at benchmark seeds 0 and 1, where clean demos gave 13/50 and 32/100
   aim_noise: 0.0
