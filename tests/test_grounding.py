@@ -117,14 +117,14 @@ def test_first_frame_table_gives_every_frame_its_episodes_first_answer():
         per_episode(table, torch.tensor([1, 0, 7]))
 
 
-def _located_policy(read_at: str):
+def _located_policy(read_at: str, **locator):
     from anchoralign.models.policy import build_policy
 
     cfg = OmegaConf.create({
         "backbone": {"_target_": "anchoralign.models.backbones.factory.tiny_vlm", "pretrained": False, "num_cameras": 2,
                      "lora": {"enabled": False}},
         "action_head": {"_target_": "anchoralign.models.heads.BridgeAttentionHead", "_partial_": True, "chunk_size": 4},
-        "policy": {"num_action_queries": 4, "finetune": "frozen", "locator": {"read_at": read_at}}})
+        "policy": {"num_action_queries": 4, "finetune": "frozen", "locator": {"read_at": read_at, **locator}}})
     torch.manual_seed(0)
     return build_policy(cfg).eval()
 
@@ -231,3 +231,194 @@ def test_locator_reads_experiment_scores_its_variants():
         Variant.parse("wrist:10:10")
     with pytest.raises(ValueError, match="only 400 are not held out"):
         run_variant(d, Variant("all", 450, 10), heldout=100)
+
+
+def test_offset_reads_experiment_scores_its_variants():
+    """experiments/offset_reads.py fits the product's OffsetLocator on the second camera's tokens."""
+    from experiments.offset_reads import BINS, run_variant
+
+    scenes, y = synthetic_scenes(500, seed=0)
+    raw = torch.cat([torch.randn_like(scenes.raw) * 0.05, scenes.raw], dim=2)  # camera 0: nothing to see
+    d = {"raw": raw, "code": scenes.instruction, "gripper": y[:, :2], "world": y[:, :2] * 0.5,
+         "num_cameras": 2, "hidden": 16, "tokens": raw.shape[2]}
+    r = run_variant(d, "gripper", True, heldout=100, steps=600)
+    assert set(r) == {"fit_s", "mean", "median", "p90", "slope", *(f"{lo:g}-{hi:g} cm" for lo, hi in BINS)}
+    assert r["mean"] < 5 and 0.5 < r["slope"] < 1.5, r  # it learnt to point (a guess of the middle: ~10 cm)
+    assert run_variant(d, "world", False, heldout=100, steps=50)["mean"] > 0
+
+
+# --- the wrist refinement (policy.locator.refine_camera) -----------------------------------------
+
+def _down_axis_angle(yaw: float):
+    """Proprio's axis-angle of a gripper pointing straight down with its x axis at `yaw` (robosuite's maths)."""
+    import numpy as np
+    from robosuite.utils.transform_utils import mat2quat, quat2axisangle
+
+    x, z = np.array([np.cos(yaw), np.sin(yaw), 0.0]), np.array([0.0, 0.0, -1.0])
+    return torch.tensor(quat2axisangle(mat2quat(np.stack([x, np.cross(z, x), z], axis=1))), dtype=torch.float32)
+
+
+def test_heading_reads_the_grippers_yaw_from_proprio_and_offsets_invert():
+    from anchoralign.models.grounding import gripper_offset, heading, rotate_xy
+
+    for yaw in (-2.8, -1.0, 0.0, 0.4, 1.5707963, 3.0):
+        assert abs(float(heading(_down_axis_angle(yaw)[None])[0]) - yaw) < 1e-4
+    rot = rotate_xy(torch.tensor([[0.0, -0.02]]), torch.tensor([1.5707963]))
+    torch.testing.assert_close(rot, torch.tensor([[0.02, 0.0]]), atol=1e-6, rtol=0)
+    eef = torch.tensor([[0.10, -0.05, 0.9]])
+    aa = _down_axis_angle(0.7)[None]
+    off = gripper_offset(torch.tensor([[0.13, -0.01]]), eef, aa)
+    assert abs(float(off.norm()) - 0.05) < 1e-6  # a rotation: the distance is kept
+    torch.testing.assert_close(eef[:, :2] + rotate_xy(off, heading(aa)), torch.tensor([[0.13, -0.01]]))
+
+
+def test_refine_answer_replaces_the_target_only_near_the_first_answer_at_hover_height():
+    from anchoralign.models.grounding import refine_answer
+    from anchoralign.sim.tabletop.scene import TABLE_TOP_Z
+
+    cfg = LocatorConfig(refine_camera=1, refine_radius=0.06, refine_height=(0.07, 0.14))
+    first = torch.tensor([[1.0, 0.0, 0.5, -1.0, 2.0]])  # scaled: target (0.1, 0) m, plate (-0.1, 0.2) m
+    current = first + torch.tensor([[0.1, 0.1, 0.0, 0.0, 0.0]])
+    aa = _down_axis_angle(1.5707963)[None]
+    reading = torch.tensor([[0.0, -0.2]])  # 2 cm along the gripper's -y, i.e. world +x at this heading
+    near = torch.tensor([[0.12, 0.01, TABLE_TOP_Z + 0.10]])
+    out = refine_answer(first, current, reading, near, aa, cfg)
+    torch.testing.assert_close(out[:, :2], torch.tensor([[1.4, 0.1]]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(out[:, 2:], first[:, 2:])  # height and plate: the first answer's
+    for far in ([0.17, 0.01, TABLE_TOP_Z + 0.10], [0.12, 0.01, TABLE_TOP_Z + 0.20], [0.12, 0.01, TABLE_TOP_Z + 0.03]):
+        torch.testing.assert_close(refine_answer(first, current, reading, torch.tensor([far]), aa, cfg), current)
+    with pytest.raises(ValueError, match="read_at=first"):
+        LocatorConfig(refine_camera=1, read_at="every")
+    with pytest.raises(ValueError, match="other than"):
+        LocatorConfig(refine_camera=0, camera=0)
+    with pytest.raises(ValueError, match="refine_height"):
+        LocatorConfig(refine_camera=1, refine_height=(0.1, 0.05))
+
+
+def test_episode_answers_latch_the_last_reading_frame_by_frame():
+    """What a rollout acts on at each frame: the first answer until the gripper reaches it, then each
+    reading while it hovers there, then the last one (the descent, the lift: out of the band)."""
+    from anchoralign.models.grounding import episode_answers
+    from anchoralign.sim.tabletop.scene import TABLE_TOP_Z
+
+    cfg = LocatorConfig(refine_camera=1)
+    first = torch.tensor([[1.0, 0.0, 0.5, 0.0, 0.0], [-1.0, -1.0, 0.5, 0.0, 0.0]])
+    z = TABLE_TOP_Z + torch.tensor([0.2, 0.1, 0.1, 0.1, 0.03, 0.2])  # approach, hover x3, descent, lift
+    xy = torch.tensor([[0.3, 0.3], [0.11, 0.0], [0.105, 0.0], [0.1, 0.0], [0.1, 0.0], [0.1, 0.0]])
+    pos = torch.cat([xy, z[:, None]], 1)
+    reading = torch.tensor([[0.0, 0.0], [0.05, 0.0], [0.1, 0.0], [0.15, 0.0], [0.9, 0.0], [0.9, 0.0]])
+    aa = _down_axis_angle(0.0)[None].expand(6, 3)
+    # episode 0's six frames in a shuffled order, and episode 1's frame 0 only
+    order = torch.tensor([3, 0, 5, 1, 4, 2])
+    ep = torch.cat([torch.zeros(6, dtype=torch.long), torch.ones(1, dtype=torch.long)])
+    fr = torch.cat([order, torch.zeros(1, dtype=torch.long)])
+    table = episode_answers(first, ep, fr, torch.cat([reading[order], reading[:1]]), torch.cat([pos[order], pos[:1]]),
+                            torch.cat([aa[order], aa[:1]]), cfg)
+    assert table.shape == (2, 6, 5)
+    xs = table[0, :, 0].tolist()
+    expect = [1.0, 1.15, 1.15, 1.15, 1.15, 1.15]  # x = 10 * (eef x + reading / 10)
+    assert xs == pytest.approx(expect, abs=1e-5), xs
+    assert table[1, 0].tolist() == pytest.approx(first[1].tolist()) and bool(table[1, 1:].isnan().all())
+    rows = per_episode(table, torch.tensor([0, 0]), torch.tensor([5, 1]))
+    assert rows[:, 0].tolist() == pytest.approx([1.15, 1.15], abs=1e-5)
+    with pytest.raises(KeyError, match=r"\(1, 3\)"):
+        per_episode(table, torch.tensor([1]), torch.tensor([3]))
+    with pytest.raises(ValueError, match="frames' indices"):
+        per_episode(table, torch.tensor([0]))
+
+
+def test_a_refining_rollout_moves_its_answer_only_near_the_target():
+    import numpy as np
+
+    from _policy_inputs import Obs, stats
+    from anchoralign.models.rollout import VLARolloutPolicy
+    from anchoralign.sim.tabletop.scene import TABLE_TOP_Z
+
+    policy = _located_policy("first", refine_camera=1)
+    assert policy.refines_locator and not any(p.requires_grad for p in policy.offset_locator.parameters())
+    r = VLARolloutPolicy(policy, stats(), {"cameras": ["front", "wrist"], "image_size": 64})
+    r.reset()
+    far = Obs(0)
+    far.proprio = np.array([0.9, 0.9, TABLE_TOP_Z + 0.3, *_down_axis_angle(0.0).tolist(), 0.04, -0.04], np.float32)
+    r.act_chunk(far)
+    first = r.episode_grounding.clone()
+    torch.testing.assert_close(r.episode_answer, first)  # far from its first answer: nothing to refine
+    near = Obs(1)
+    g = first[0] / GROUNDING_SCALE
+    near.proprio = np.array([float(g[0]), float(g[1]), TABLE_TOP_Z + 0.1, *_down_axis_angle(0.0).tolist(), 0.04, -0.04],
+                            np.float32)
+    r.act_chunk(near)
+    torch.testing.assert_close(r.episode_grounding, first)  # the first answer stays
+    moved = r.episode_answer.clone()
+    assert (moved[:, :2] - first[:, :2]).abs().max() > 1e-4 and torch.equal(moved[:, 2:], first[:, 2:])
+    r.act_chunk(far)  # away again: the last reading is kept
+    torch.testing.assert_close(r.episode_answer, moved)
+    r.reset()
+    assert r.episode_grounding is None and r.episode_answer is None
+
+
+@pytest.mark.mujoco
+def test_hover_scenes_put_the_gripper_above_the_target():
+    import numpy as np
+
+    from _policy_inputs import stats
+    from anchoralign.data.grounding import render_hover_scenes
+    from anchoralign.models.grounding import gripper_offset, heading
+    from anchoralign.sim.tabletop.scene import TABLE_TOP_Z
+
+    s = render_hover_scenes(4, stats(), 4, image_size=32, radius=0.05, heights=(0.08, 0.12), progress=False)
+    raw = torch.from_numpy(s.proprio)
+    h = raw[:, 2] - TABLE_TOP_Z
+    assert bool(((h > 0.079) & (h < 0.121)).all()), h
+    off = gripper_offset(torch.from_numpy(s.grounding[:, :2]), raw[:, :3], raw[:, 3:6])
+    assert float(off.norm(dim=1).max()) < 0.0505 and float(off.norm(dim=1).std()) > 1e-3
+    yaw = heading(raw[:, 3:6])
+    assert float(yaw.std()) > 0.05  # headings drawn per scene
+    assert all(f["wrist"].shape == (32, 32, 3) and f["wrist"].std() > 0 for f in s.frames)
+    with pytest.raises(ValueError, match="heights"):
+        render_hover_scenes(1, stats(), 4, heights=(0.1, 0.1))
+    assert np.isfinite(s.proprio).all()
+
+
+def test_the_diagnostic_reads_a_refining_policys_frames_as_a_rollout_reaches_them(tmp_path):
+    """analysis/diagnostic.py: a frame's action chunk is the one the policy gives after the frames before
+    it moved its answer, whether the frame is asked alone or with the whole episode."""
+    import numpy as np
+
+    from _policy_inputs import stats
+    from anchoralign.analysis.diagnostic import PolicyFramePredictor
+    from anchoralign.data.lerobot.reader import LeRobotSource
+    from anchoralign.testing.lerobot import write_synthetic_dataset
+
+    root = tmp_path / "tiny"
+    write_synthetic_dataset(root, n_episodes=1, image_size=64, lengths=(8, 8), codec="h264")
+    source = LeRobotSource(root)
+    everywhere = {"refine_camera": 1, "refine_radius": 100.0, "refine_height": (-100.0, 100.0)}  # always refines
+    refining = PolicyFramePredictor(_located_policy("first", **everywhere), stats(), source, language_probe="align_head")
+    whole = refining.action_chunks(0, np.arange(8))
+    np.testing.assert_allclose(refining.action_chunks(0, np.array([5, 2])), whole[[5, 2]], atol=1e-5)
+    plain = PolicyFramePredictor(_located_policy("first"), stats(), source, language_probe="align_head")
+    assert np.abs(plain.action_chunks(0, np.arange(8)) - whole).max() > 1e-5  # the refined answers reach the head
+
+
+def test_token_positions_add_each_slots_learnt_xy_to_what_its_token_predicts():
+    """token_positions: the pointed-at mean is over (token's own prediction + its slot's learnt x/y)."""
+    torch.manual_seed(0)
+    slots, d = 6, 16
+    loc = TargetLocator(d, 1, LocatorConfig(width=8, camera=1, token_positions=True), num_cameras=2, tokens_per_camera=slots)
+    assert loc.token_xy.shape == (slots, 2)  # one camera's slots
+    vision, code = torch.randn(3, 2 * slots, d), torch.randn(3, d)
+    plain = loc(vision, code)
+    with torch.no_grad():
+        loc.token_xy.copy_(torch.tensor([[0.5, -1.0]]).expand(slots, 2))  # the same shift everywhere ...
+    torch.testing.assert_close(loc(vision, code)[:, :2], plain[:, :2] + torch.tensor([0.5, -1.0]))  # ... shifts the mean
+    torch.testing.assert_close(loc(vision, code)[:, 3:], plain[:, 3:] + torch.tensor([0.5, -1.0]))  # plate likewise
+    with torch.no_grad():
+        loc.token_xy.zero_()
+        loc.token_xy[2] = torch.tensor([100.0, 0.0])  # one slot far away pulls by its attention weight
+    moved = loc(vision, code)[:, 0] - plain[:, 0]
+    assert bool((moved > 0).all()) and bool((moved < 100).all())
+    with pytest.raises(ValueError, match="fixed number of vision tokens"):
+        TargetLocator(d, 1, LocatorConfig(token_positions=True), 1, None)
+    with pytest.raises(ValueError, match="6 token slots, got 5"):
+        TargetLocator(d, 1, LocatorConfig(token_positions=True, camera=None), 1, slots)(torch.zeros(1, 5, d), torch.zeros(1, d))

@@ -94,7 +94,9 @@ def test_train_py_warms_the_head_up_before_finetuning(dataset, tmp_path):
                                              "callbacks.head_warmup.cache_batch_size=4",
                                              "callbacks.head_warmup.locator_scenes=6",
                                              "callbacks.head_warmup.locator_steps=100",
-                                             "callbacks.head_warmup.locator_batch_size=4"]))
+                                             "callbacks.head_warmup.locator_batch_size=4",
+                                             "callbacks.head_warmup.hover_scenes=6",
+                                             "callbacks.head_warmup.hover_steps=20"]))
     m = run_main(cfg)
     assert m["global_step"] == 3
     scalars = read_scalars(tmp_path / "tb")
@@ -107,8 +109,38 @@ def test_train_py_warms_the_head_up_before_finetuning(dataset, tmp_path):
     # in the checkpoint for a resumed run (which skips the warm-up)
     ckpt = torch.load(next(tmp_path.rglob("last.ckpt")), map_location="cpu", weights_only=True)
     table = ckpt["anchoralign"]["episode_grounding"]
-    assert table.shape == (3, 5) and bool(table.isfinite().all())  # the synthetic dataset: 3 episodes
-    assert float(table[:, :2].std(0).min()) > 0  # episodes differ: not one answer broadcast
+    # the default also refines it by the wrist camera: an answer per frame ([episodes, frames, 5])
+    assert table.shape[0] == 3 and table.shape[2] == 5 and bool(table[:, 0].isfinite().all())  # 3 episodes
+    assert float(table[:, 0, :2].std(0).min()) > 0  # episodes differ: not one answer broadcast
+
+
+def test_train_py_warms_a_refining_locator_and_finetunes_on_its_per_frame_answers(dataset, tmp_path):
+    """policy.locator.refine_camera=1: the OffsetLocator learns from hover scenes after the locator, and
+    every demo frame gets the answer a rollout would have reached there, kept in the checkpoint."""
+    from anchoralign.models.artefact import load_policy
+    from anchoralign.training.run import main as run_main
+
+    from test_train import composed, read_scalars, small
+
+    cfg = composed(small(dataset, tmp_path, ["callbacks.head_warmup.steps=10", "callbacks.head_warmup.batch_size=8",
+                                             "callbacks.head_warmup.cache_batch_size=4",
+                                             "callbacks.head_warmup.locator_scenes=6",
+                                             "callbacks.head_warmup.locator_steps=20",
+                                             "callbacks.head_warmup.locator_batch_size=4",
+                                             "callbacks.head_warmup.hover_scenes=6",
+                                             "callbacks.head_warmup.hover_steps=30",
+                                             "policy.locator.refine_camera=1"]))
+    m = run_main(cfg)
+    assert m["global_step"] == 3
+    scalars = read_scalars(tmp_path / "tb")
+    assert len(scalars["warmup/loss_offset_locator"]) == 1
+    assert 0 < scalars["warmup/offset_locator_heldout_offset_xy_cm"][0] < 100
+    ckpt = torch.load(next(tmp_path.rglob("last.ckpt")), map_location="cpu", weights_only=True)
+    table = ckpt["anchoralign"]["episode_grounding"]
+    assert table.dim() == 3 and table.shape[0] == 3 and table.shape[2] == 5  # [episodes, frames, 5]
+    assert bool(table[:, 0].isfinite().all())  # every episode's first frame has its answer
+    lp = load_policy(next(tmp_path.rglob("export")))
+    assert lp.policy.refines_locator  # the export rebuilds the refinement
 
 
 from test_train import dataset  # noqa: E402,F401  (the synthetic LeRobot dataset fixture)

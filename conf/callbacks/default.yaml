@@ -44,3 +44,9 @@ head_warmup:                    # LP-FT: the new action head first trains on cac
   locator_batch_size: 64
   locator_lr: 1.0e-3
   locator_robot_noise: [0.02, 0.15]   # joint noise range (rad): wider than the episodes' 0.02, for the wrist view
+  # the wrist refinement's scenes (policy.locator.refine_camera only): the gripper placed by inverse
+  # kinematics above the target, within hover_radius (m), its heading turned up to hover_yaw_range (rad)
+  hover_scenes: 3000
+  hover_steps: 6000
+  hover_radius: 0.08
+  hover_yaw_range: 1.0

@@ -16,3 +16,10 @@ locator:
   width: 64
   camera: 0             # point at the front camera's tokens (fixed to the table); null: every camera's
   read_at: first        # read on the episode's first observation and kept (mid-episode the arm hides the target); every
+  token_positions: true      # a learnt x/y per token slot added to each token's predicted position: held out
+                             # 1.26 cm where without it 2.34 (Prismatic-family backbones only)
+  # the wrist refinement (models/grounding.py): near its first answer, at hover height, the target's offset
+  # from the gripper is read in the wrist camera's tokens and replaces the answer's target x/y; null: off
+  refine_camera: 1           # the wrist camera
+  refine_radius: 0.06        # m (x/y) from the first answer
+  refine_height: [0.07, 0.14]  # m above the table top (the expert hovers at 0.11)

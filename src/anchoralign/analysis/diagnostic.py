@@ -247,13 +247,31 @@ class PolicyFramePredictor:
 
     @torch.no_grad()
     def action_chunks(self, ep: int, frames: np.ndarray) -> np.ndarray:
-        out = []
+        frames = np.asarray(frames)
         g = self._episode_grounding(ep)
-        for _, b in self._batches(ep, np.asarray(frames)):
-            pred = self.policy.predict_actions(b.images, b.instructions, b.proprio,
-                                               None if g is None else g.expand(len(b.instructions), -1))
+        # a refining locator's answer at a frame depends on the frames before it, as in a rollout: every
+        # frame from 0 is read in order (models.grounding.refine_answer), then the asked ones are kept
+        refine = bool(getattr(self.policy, "refines_locator", False)) and len(frames) > 0
+        run = np.arange(int(frames.max()) + 1) if refine else frames
+        raw = torch.as_tensor(np.asarray(self.source.states(ep), np.float32)) if refine else None
+        state, out = g, []
+        for sel, b in self._batches(ep, run):
+            first = None if g is None else g.expand(len(b.instructions), -1)
+            if not refine:
+                pred = self.policy.predict_actions(b.images, b.instructions, b.proprio, first)
+            else:
+                from anchoralign.models.grounding import refine_answer
+
+                o, ctx, _ = self.policy.encode(b.images, b.instructions, b.proprio, grounding=first)
+                offsets, answers = self.policy.read_offset(o, ctx), []
+                for i, f in enumerate(sel):
+                    p = raw[int(f)][None].to(offsets.device)
+                    state = refine_answer(g, state, offsets[i:i + 1], p[:, :3], p[:, 3:6], self.policy.locator.cfg)
+                    answers.append(state)
+                pred = self.policy.action_head.predict(self.policy.with_grounding(ctx, b.proprio, torch.cat(answers)))
             out.append(self.stats.unnormalize_action(pred.float().cpu().numpy()))
-        return np.concatenate(out).astype(np.float64)
+        chunks = np.concatenate(out).astype(np.float64)
+        return chunks[frames] if refine else chunks
 
     @torch.no_grad()
     def answers(self, ep: int, frames: np.ndarray, axis: str) -> np.ndarray:

@@ -25,13 +25,25 @@ table; a wrist token's table position depends on the arm's pose), and by default
 on its first observation (`read_at: first`): mid-episode the arm hides the target from the front
 camera and the answer was 9-11 cm off (experiments/README.md, "locator_reads").
 
+The wrist refinement (`refine_camera`, docs/design.md §6.9): the front camera's 8 x 8 token grid puts
+the first-frame answer ~2.4 cm off the target on held-out scenes, and BC handed positions 2 cm off
+succeeds 62 % where exact ones give 80 %. Once the gripper hovers near that answer, the target sits
+in the wrist camera's view, a few tokens wide. `OffsetLocator` points at the wrist camera's tokens
+the same way and predicts where the target is relative to the gripper, in the gripper's heading
+frame (the wrist camera turns with the hand); it learns from rendered scenes with the arm placed
+above the target by inverse kinematics (data/grounding.py). `refine_answer` then replaces the
+answer's target x/y with gripper + offset while the gripper is within `refine_radius` of the
+first answer and at a height in `refine_height`, and keeps the last such reading otherwise. Like
+the first-frame reading it is episode state, applied the same way to the demo frames in training
+(`episode_answers`) and to the observations of a rollout (models/rollout.py).
+
 Units: GROUNDING_FEATURES in world metres times GROUNDING_SCALE (decimetres: the table spans about
 ±0.3 m, heights 3-8 cm), so the regression targets are of order one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import nn
@@ -58,6 +70,16 @@ class LocatorConfig:
     # whole episode (rollouts latch it between resets, demo frames read their episode's first frame);
     # "every" = on every observation. Mid-episode the arm hides the target from the front camera.
     read_at: str = "first"
+    # a learned x/y per token slot, added to what each token predicts of its object's position (the
+    # OffsetLocator always has it: on the wrist camera's tokens it took the held-out error 1.56 -> 0.80 cm;
+    # the tokens' own features say little of where in the image they sit)
+    token_positions: bool = False
+    # the wrist refinement (module docstring): the camera whose tokens tell the target's offset from the
+    # gripper (null: off); the gripper's distance (m, x/y) from the first answer and its height (m) above
+    # the table top within which a reading replaces the answer's target x/y (the hover scenes' range)
+    refine_camera: int | None = None
+    refine_radius: float = 0.06
+    refine_height: tuple[float, float] = (0.07, 0.14)
 
     @property
     def layers(self) -> tuple[int, ...]:
@@ -75,6 +97,20 @@ class LocatorConfig:
             raise ValueError(f"policy.locator.read_at must be one of {READ_AT}, got {self.read_at!r}")
         if self.camera is not None and int(self.camera) < 0:
             raise ValueError(f"policy.locator.camera must be a camera index >= 0 or null (all), got {self.camera}")
+        object.__setattr__(self, "refine_height", tuple(float(v) for v in self.refine_height))
+        if self.refine_camera is not None:
+            lo, hi = self.refine_height if len(self.refine_height) == 2 else (1.0, 0.0)  # (1, 0): refused below
+            if int(self.refine_camera) < 0 or self.refine_camera == self.camera or self.read_at != "first":
+                raise ValueError(f"policy.locator.refine_camera={self.refine_camera} needs a camera index >= 0 other than "
+                                 f"policy.locator.camera={self.camera}, and read_at=first (it refines the first answer), "
+                                 f"got read_at={self.read_at!r}")
+            if not self.refine_radius > 0 or not lo < hi:
+                raise ValueError(f"policy.locator.refine_radius must be > 0 (m) and refine_height a range [lo, hi] (m above "
+                                 f"the table top) with lo < hi; got {self.refine_radius}, {list(self.refine_height)}")
+
+    @property
+    def refines(self) -> bool:
+        return self.refine_camera is not None
 
 
 def instruction_code(inputs_embeds: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
@@ -86,7 +122,8 @@ def instruction_code(inputs_embeds: torch.Tensor, text_mask: torch.Tensor) -> to
 class TargetLocator(nn.Module):
     """(vision states [B, N, d], instruction code [B, d]) -> [B, 5] GROUNDING_FEATURES (scaled)."""
 
-    def __init__(self, hidden_size: int, num_layers: int, cfg: LocatorConfig, num_cameras: int = 1):
+    def __init__(self, hidden_size: int, num_layers: int, cfg: LocatorConfig, num_cameras: int = 1,
+                 tokens_per_camera: int | None = None):
         super().__init__()
         for v in cfg.layers:
             if not -num_layers <= v < num_layers:
@@ -107,33 +144,130 @@ class TargetLocator(nn.Module):
         self.plate_score = nn.Linear(dv, 1)
         self.position = nn.Sequential(nn.Linear(dv, w), nn.GELU(), nn.Linear(w, 2))
         self.height = nn.Sequential(nn.Linear(d, w), nn.GELU(), nn.Linear(w, 1))
+        self.token_xy = None
+        if cfg.token_positions:
+            if not tokens_per_camera:
+                raise ValueError("policy.locator.token_positions and refine_camera need a backbone with a fixed number of "
+                                 "vision tokens per camera (num_vision_tokens: the Prismatic family); this one has none: "
+                                 "set policy.locator.token_positions=false policy.locator.refine_camera=null")
+            n = int(tokens_per_camera) * (1 if cfg.camera is not None else self.num_cameras)
+            self.token_xy = nn.Parameter(torch.zeros(n, 2))
 
     def forward(self, vision: torch.Tensor, instruction: torch.Tensor, vision_mask: torch.Tensor | None = None) -> torch.Tensor:
         """`vision`: every camera's vision tokens, camera-major (the policy's `raw_features: vision`), each
         token's states from the config's layers concatenated (`read` and `CachedContexts.locator_inputs` do it)."""
-        if self.cfg.camera is not None:
+        v, target, pos, vision_mask = self._point(vision, instruction, vision_mask)
+        plate = self.plate_score(v)[..., 0]
+        if vision_mask is not None:
+            plate = plate.masked_fill(~vision_mask, float("-inf"))
+        plate_xy = torch.einsum("bn,bnk->bk", plate.softmax(-1), pos)
+        return torch.cat([target, self.height(instruction.float()), plate_xy], dim=1)
+
+    def _point(self, vision, instruction, vision_mask):
+        """(normed tokens of the config's camera, the instruction-scored mean of their positions [B, 2],
+        every token's position [B, N, 2], their mask)."""
+        cam = self.cfg.camera
+        if cam is not None:
             n = vision.shape[1] // self.num_cameras
             if n * self.num_cameras != vision.shape[1]:
                 raise ValueError(f"the locator got {vision.shape[1]} vision tokens, not a multiple of the "
                                  f"{self.num_cameras} cameras: it needs policy.raw_features=vision")
-            sl = slice(int(self.cfg.camera) * n, (int(self.cfg.camera) + 1) * n)
+            sl = slice(int(cam) * n, (int(cam) + 1) * n)
             vision = vision[:, sl]
             vision_mask = None if vision_mask is None else vision_mask[:, sl]
         v = self.norm(vision.float())
-        c = instruction.float()
-        score = torch.einsum("bnw,bw->bn", self.key(v), self.code(c)) / self.key.out_features ** 0.5
-        plate = self.plate_score(v)[..., 0]
+        score = torch.einsum("bnw,bw->bn", self.key(v), self.code(instruction.float())) / self.key.out_features ** 0.5
         if vision_mask is not None:
             score = score.masked_fill(~vision_mask, float("-inf"))
-            plate = plate.masked_fill(~vision_mask, float("-inf"))
-        pos = self.position(v)  # [B, N, 2]: the table x/y of the object this token shows
-        target = torch.einsum("bn,bnk->bk", score.softmax(-1), pos)
-        plate_xy = torch.einsum("bn,bnk->bk", plate.softmax(-1), pos)
-        return torch.cat([target, self.height(c), plate_xy], dim=1)
+        pos = self.position(v)  # [B, N, 2]: the x/y of the object this token shows
+        if self.token_xy is not None:
+            if self.token_xy.shape[0] != pos.shape[1]:
+                raise ValueError(f"the locator learnt positions for {self.token_xy.shape[0]} token slots, got {pos.shape[1]}")
+            pos = pos + self.token_xy
+        return v, torch.einsum("bn,bnk->bk", score.softmax(-1), pos), pos, vision_mask
 
     def read(self, raw_states, instruction: torch.Tensor, raw_mask=None) -> torch.Tensor:
         """From per-layer vision states (a HeadContext's tuple, or a cache's [N, L, ...] stack unbound on dim 1)."""
         return self.forward(torch.cat([raw_states[v] for v in self.cfg.layers], -1), instruction, raw_mask)
+
+
+class OffsetLocator(TargetLocator):
+    """(vision states [B, N, d], instruction code [B, d]) -> [B, 2] the target's x/y offset from the gripper in
+    its heading frame (scaled), pointed at on the `refine_camera`'s tokens (module docstring)."""
+
+    def __init__(self, hidden_size: int, num_layers: int, cfg: LocatorConfig, num_cameras: int = 1,
+                 tokens_per_camera: int | None = None):
+        if not cfg.refines:
+            raise ValueError("OffsetLocator needs policy.locator.refine_camera")
+        super().__init__(hidden_size, num_layers, replace(cfg, camera=int(cfg.refine_camera), refine_camera=None,
+                                                          token_positions=True), num_cameras, tokens_per_camera)
+        self.plate_score = self.height = None  # it answers one thing: where the target is from here
+
+    def forward(self, vision: torch.Tensor, instruction: torch.Tensor, vision_mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self._point(vision, instruction, vision_mask)[1]
+
+
+def heading(eef_axis_angle: torch.Tensor) -> torch.Tensor:
+    """[B] the yaw of the gripper frame's x axis in the world x/y plane, from proprio's axis-angle."""
+    aa = eef_axis_angle.float()
+    angle = aa.norm(dim=-1, keepdim=True)
+    k = aa / angle.clamp_min(1e-9)
+    c, s = angle.cos(), angle.sin()
+    # Rodrigues' first column: R e_x = c e_x + s (k x e_x) + (1 - c) k_x k
+    r00 = c[:, 0] + (1 - c[:, 0]) * k[:, 0] ** 2
+    r10 = s[:, 0] * k[:, 2] + (1 - c[:, 0]) * k[:, 0] * k[:, 1]
+    return torch.atan2(r10, r00)
+
+
+def rotate_xy(xy: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """[B, 2] x/y rotated by `yaw` [B] (radians) about the vertical."""
+    c, s = yaw.cos(), yaw.sin()
+    return torch.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], dim=1)
+
+
+def gripper_offset(target_xy: torch.Tensor, eef_pos: torch.Tensor, eef_axis_angle: torch.Tensor) -> torch.Tensor:
+    """[B, 2] metres: the target's x/y relative to the gripper, in its heading frame (OffsetLocator's label)."""
+    return rotate_xy(target_xy.float() - eef_pos[:, :2].float(), -heading(eef_axis_angle))
+
+
+def refine_answer(first: torch.Tensor, current: torch.Tensor, offset: torch.Tensor, eef_pos: torch.Tensor,
+                  eef_axis_angle: torch.Tensor, cfg: LocatorConfig) -> torch.Tensor:
+    """[B, 5] the answer after one observation: its target x/y = the gripper's + the OffsetLocator's reading
+    (`offset`, scaled) where the gripper (raw proprio: position in m, axis-angle) is within `refine_radius`
+    of the first answer and at a height in `refine_height` above the table; elsewhere `current` (the
+    last such reading, or the first answer)."""
+    from anchoralign.sim.tabletop.scene import TABLE_TOP_Z
+
+    pos = eef_pos.float()
+    lo, hi = cfg.refine_height
+    near = (pos[:, :2] - first[:, :2].float() / GROUNDING_SCALE).norm(dim=1) < cfg.refine_radius
+    h = pos[:, 2] - TABLE_TOP_Z
+    use = near & (h >= lo) & (h <= hi)
+    xy = (pos[:, :2] + rotate_xy(offset.float() / GROUNDING_SCALE, heading(eef_axis_angle))) * GROUNDING_SCALE
+    out = current.float().clone()
+    out[:, :2] = torch.where(use.unsqueeze(1), xy, out[:, :2])
+    return out
+
+
+def episode_answers(first: torch.Tensor, episode: torch.Tensor, frame: torch.Tensor, offset: torch.Tensor,
+                    eef_pos: torch.Tensor, eef_axis_angle: torch.Tensor, cfg: LocatorConfig) -> torch.Tensor:
+    """[E, T, 5] what a refining policy acts on at every frame of every episode: `refine_answer` applied
+    frame by frame from each episode's first answer (`first`, a first_frame_table), as a rollout applies
+    it. Inputs per cached frame (any order, duplicates allowed); frames absent from them are NaN."""
+    E, T = first.shape[0], int(frame.max()) + 1 if len(frame) else 0
+    ep, fr = episode.long(), frame.long()
+    dense = {k: torch.zeros(E, T, v.shape[1]) for k, v in (("off", offset), ("pos", eef_pos), ("aa", eef_axis_angle))}
+    for k, v in (("off", offset), ("pos", eef_pos), ("aa", eef_axis_angle)):
+        dense[k][ep, fr] = v.float()
+    seen = torch.zeros(E, T, dtype=torch.bool)
+    seen[ep, fr] = True
+    table = torch.full((E, T, first.shape[1]), float("nan"))
+    state = first.float().clone()
+    for t in range(T):
+        new = refine_answer(first, state, dense["off"][:, t], dense["pos"][:, t], dense["aa"][:, t], cfg)
+        state = torch.where(seen[:, t].unsqueeze(1), new, state)
+        table[:, t] = torch.where(seen[:, t].unsqueeze(1), state, table[:, t])
+    return table
 
 
 def locator_loss(pred: torch.Tensor, target_m: torch.Tensor) -> torch.Tensor:
@@ -148,6 +282,11 @@ def locator_errors_cm(pred: torch.Tensor, target_m: torch.Tensor) -> dict[str, f
             "plate_xy_cm": float(e[:, 3:].norm(dim=1).mean())}
 
 
+def offset_errors_cm(pred: torch.Tensor, target_m: torch.Tensor) -> dict[str, float]:
+    """Mean distance (cm) of the OffsetLocator's x/y reading from the target's true offset."""
+    return {"offset_xy_cm": float(((pred.detach().float() / GROUNDING_SCALE - target_m.float()) * 100).norm(dim=1).mean())}
+
+
 def first_frame_table(episode: torch.Tensor, frame: torch.Tensor, answers: torch.Tensor) -> torch.Tensor:
     """[max episode + 1, 5] each episode's answer on its first frame (frame 0); NaN rows for episodes not
     among these frames. What a policy with `read_at: first` acts on for every frame of that episode."""
@@ -158,8 +297,22 @@ def first_frame_table(episode: torch.Tensor, frame: torch.Tensor, answers: torch
     return table
 
 
-def per_episode(table: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
-    """[B, 5] the table's rows for these episodes; an error names the episodes it lacks."""
+def per_episode(table: torch.Tensor, episode: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
+    """[B, 5] the table's rows for these episodes (a first_frame_table), or for these frames of them (an
+    episode_answers table, [E, T, 5]); an error names the episodes it lacks."""
+    if table.dim() == 3:
+        if frame is None:
+            raise ValueError("a per-frame answer table (policy.locator.refine_camera) needs the frames' indices")
+        ep, fr = episode.long().cpu(), frame.long().cpu()
+        E, T = table.shape[:2]
+        ok = (ep >= 0) & (ep < E) & (fr >= 0) & (fr < T)
+        rows = torch.full((len(ep), table.shape[2]), float("nan"))
+        rows[ok] = table[ep[ok], fr[ok]]
+        bad = rows.isnan().any(1)
+        if bool(bad.any()):
+            raise KeyError(f"no locator answer for (episode, frame) {list(zip(ep[bad].tolist(), fr[bad].tolist()))[:8]}: "
+                           "the table holds the train/val frames of the run that made it")
+        return rows
     ep = episode.long().cpu()
     bad = (ep < 0) | (ep >= table.shape[0])
     rows = table[ep.clamp(0, max(0, table.shape[0] - 1))] if table.shape[0] else torch.full((len(ep), 5), float("nan"))

@@ -21,7 +21,7 @@ inputs go after the action queries, which under causal attention never see them.
 from __future__ import annotations
 
 import inspect
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import torch
@@ -31,7 +31,7 @@ from anchoralign.data.schema import ACTION_DIM, PROPRIO_DIM, Batch
 from anchoralign.models.action_tokens import ActionTokenRows
 from anchoralign.models.align_head import AlignHead
 from anchoralign.models.backbones.base import BackboneOutput, VLMBackbone
-from anchoralign.models.grounding import GROUNDING_FEATURES, LocatorConfig, TargetLocator, instruction_code
+from anchoralign.models.grounding import GROUNDING_FEATURES, LocatorConfig, OffsetLocator, TargetLocator, instruction_code
 from anchoralign.models.heads.base import ActionHead, HeadContext, HeadLoss
 
 FINETUNE_MODES = ("lora", "full", "frozen")
@@ -89,14 +89,19 @@ class VLAPolicy(nn.Module):
         self.action_token_rows = ActionTokenRows(int(action_tokens), backbone.lm_head) if int(action_tokens) else None
         # The target locator (models/grounding.py) reads stop-gradient states: it never trains the
         # backbone, so every arm's backbone learns from the paper's losses alone.
-        self.locator = None
+        self.locator = self.offset_locator = None
         if locator is not None:
             lcfg = LocatorConfig(**dict(locator))
-            if lcfg.camera is not None and raw_features != "vision":
-                raise ValueError("policy.locator.camera points at one camera's vision tokens, which needs "
+            if (lcfg.camera is not None or lcfg.refines) and raw_features != "vision":
+                raise ValueError("policy.locator.camera / refine_camera point at one camera's vision tokens, which needs "
                                  f"policy.raw_features=vision (got {raw_features!r}); or set policy.locator.camera=null")
-            self.locator = TargetLocator(d, int(backbone.num_layers), lcfg, int(backbone.num_cameras))
+            cams = int(backbone.num_cameras)
+            per_camera = getattr(backbone, "num_vision_tokens", None)  # fixed-resolution towers only (not Qwen2.5-VL)
+            per_camera = None if per_camera is None else int(per_camera) // cams
+            self.locator = TargetLocator(d, int(backbone.num_layers), lcfg, cams, per_camera)
             self.locator_projector = nn.Linear(len(GROUNDING_FEATURES), d)
+            if lcfg.refines:  # the wrist refinement of the first answer (models/grounding.py)
+                self.offset_locator = OffsetLocator(d, int(backbone.num_layers), lcfg, cams, per_camera)
         self._set_trainable()
 
     # --- construction ---------------------------------------------------------------------
@@ -127,8 +132,8 @@ class VLAPolicy(nn.Module):
             p.requires_grad_(False)
         # The locator learns only in the head warm-up, from rendered scenes (training/head_warmup.py
         # enables it there); in finetuning nothing would give it a gradient.
-        if self.locator is not None:
-            for p in self.locator.parameters():
+        for m in (self.locator, self.offset_locator):
+            for p in ([] if m is None else m.parameters()):
                 p.requires_grad_(False)
 
     @property
@@ -136,6 +141,19 @@ class VLAPolicy(nn.Module):
         """The locator reads an episode's first observation only (`policy.locator.read_at: first`): rollouts
         keep that answer until reset, training gives every frame its episode's."""
         return self.locator is not None and self.locator.cfg.read_at == "first"
+
+    @property
+    def refines_locator(self) -> bool:
+        """The first answer is refined by the wrist camera's reading near the target (`policy.locator.refine_camera`)."""
+        return self.offset_locator is not None
+
+    def read_offset(self, out: BackboneOutput, ctx: HeadContext) -> torch.Tensor:
+        """[B, 2] the OffsetLocator's reading of these frames (scaled): the target relative to the gripper."""
+        return self.offset_locator.read(tuple(h.detach() for h in ctx.raw_states), self.instruction_code(out), ctx.raw_mask)
+
+    def with_grounding(self, ctx: HeadContext, proprio: torch.Tensor, grounding: torch.Tensor) -> HeadContext:
+        """`ctx` with another locator answer: the proprio token (what the head reads it through) rebuilt."""
+        return replace(ctx, proprio=self.proprio_token(proprio.to(ctx.proprio.dtype), grounding), grounding=grounding)
 
     @property
     def chunk_size(self) -> int:

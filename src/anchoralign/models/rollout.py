@@ -52,6 +52,9 @@ class VLARolloutPolicy:
         # rollout's only episode state (the policy server keeps one per connection).
         self.latch_grounding = bool(getattr(policy, "reads_locator_once", False))
         self.episode_grounding: torch.Tensor | None = None
+        # With the wrist refinement (policy.locator.refine_camera) the answer the head acts on moves on from
+        # the first one as the wrist camera reads the target near it (models.grounding.refine_answer).
+        self.episode_answer: torch.Tensor | None = None
         # The evaluation labels executed chunks with `normalize_actions` when the policy has it, else on
         # the env actions themselves: offer it only when the labels were trained in normalised space.
         if self.meta.get("label_space", "raw") == "normalized":
@@ -60,14 +63,22 @@ class VLARolloutPolicy:
     def reset(self) -> None:
         """A new episode: every chunk starts from the current observation, and the locator (if the
         policy reads it at the episode's start) reads the next one."""
-        self.episode_grounding = None
+        self.episode_grounding = self.episode_answer = None
 
     def _encode(self, obs):
         images, instr, proprio = self._inputs(obs)
-        out = self.policy.encode(images, instr, proprio, grounding=self.episode_grounding)
+        current = self.episode_grounding if self.episode_answer is None else self.episode_answer
+        out, ctx, h_pre = self.policy.encode(images, instr, proprio, grounding=current)
         if self.latch_grounding and self.episode_grounding is None:
-            self.episode_grounding = out[1].grounding
-        return out
+            self.episode_grounding = ctx.grounding
+        if getattr(self.policy, "refines_locator", False):
+            from anchoralign.models.grounding import refine_answer
+
+            raw = torch.as_tensor(np.asarray(obs.proprio, dtype=np.float32))[None].to(proprio.device)
+            self.episode_answer = refine_answer(self.episode_grounding, ctx.grounding, self.policy.read_offset(out, ctx),
+                                                raw[:, :3], raw[:, 3:6], self.policy.locator.cfg)
+            ctx = self.policy.with_grounding(ctx, proprio, self.episode_answer)
+        return out, ctx, h_pre
 
     # --- observation -> model inputs ---------------------------------------------------------
     def _inputs(self, obs) -> tuple[torch.Tensor, list[str], torch.Tensor]:

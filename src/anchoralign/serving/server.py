@@ -175,12 +175,14 @@ class PolicyServer:
         stateful = episode is not None and self.metadata.get("episode_state")
         if stateful:
             self.rollout.episode_grounding = episode.get("grounding")
+            self.rollout.episode_answer = episode.get("answer")
         if diagnose:
             chunk, word = self.rollout.act_and_diagnose(obs)
         else:
             chunk, word = self.rollout.act_chunk(obs), None
         if stateful:
             episode["grounding"] = self.rollout.episode_grounding
+            episode["answer"] = self.rollout.episode_answer
         out: dict[str, Any] = {ACTIONS_KEY: np.asarray(chunk, dtype=np.float32)}
         if diagnose:
             out["direction"] = -1 if word is None else int(word)

@@ -23,8 +23,11 @@ L_action; nothing else moves. A resumed run skips it: its checkpoint already hol
 A policy with a target locator (`policy.locator`, models/grounding.py) first gets its locator:
 `locator_scenes` tabletop scenes are rendered (data/grounding.py), cached the same way, and the
 locator learns the simulator's target and plate positions from them (`locator_steps`; a tenth of the
-scenes held out for the logged error in cm). Its answers on the demo frames are then cached too, so
-the action head warms up reading them as it will read them in rollouts.
+scenes held out for the logged error in cm). With the wrist refinement (`refine_camera`), its
+OffsetLocator then learns the target's offset from the gripper on `hover_scenes` scenes with the
+gripper placed above the target (`hover_steps`). Their answers on the demo frames are then cached too
+(each frame's, as a rollout reaches it: models.grounding.episode_answers), so the action head warms
+up reading them as it will read them in rollouts.
 """
 
 from __future__ import annotations
@@ -61,6 +64,12 @@ class HeadWarmupConfig:
     locator_batch_size: int = 64
     locator_lr: float = 1.0e-3
     locator_robot_noise: tuple[float, float] = (0.02, 0.15)
+    # the wrist refinement's scenes (only for policy.locator.refine_camera): the gripper placed above the
+    # target within `hover_radius` (m) at the refinement's heights, its heading turned up to `hover_yaw_range`
+    hover_scenes: int = 3000
+    hover_steps: int = 6000
+    hover_radius: float = 0.08
+    hover_yaw_range: float = 1.0
 
     def __post_init__(self):
         if int(self.steps) < 0 or int(self.batch_size) < 1 or int(self.cache_batch_size) < 1:
@@ -200,9 +209,10 @@ def fit_head(policy, data: CachedContexts, cfg: HeadWarmupConfig, log_fn=None, p
 
 
 @torch.no_grad()
-def locate(policy, data: CachedContexts, batch: int = 256, idx: torch.Tensor | None = None) -> torch.Tensor:
-    """[N, 5] the policy's locator's answers for cached frames (all, or `idx`; scaled units, models/grounding.py)."""
-    loc = policy.locator
+def locate(policy, data: CachedContexts, batch: int = 256, idx: torch.Tensor | None = None, module=None) -> torch.Tensor:
+    """[N, 5] the policy's locator's answers for cached frames (all, or `idx`; scaled units, models/grounding.py);
+    `module`: another of its locators (policy.offset_locator: [N, 2])."""
+    loc = policy.locator if module is None else module
     idx = torch.arange(len(data)) if idx is None else idx
     was = loc.training
     loc.eval()
@@ -214,35 +224,37 @@ def locate(policy, data: CachedContexts, batch: int = 256, idx: torch.Tensor | N
 
 
 def fit_locator(policy, scenes: CachedContexts, targets_m: torch.Tensor, cfg: HeadWarmupConfig, log_fn=None,
-                progress: bool = True) -> dict[str, float]:
-    """Train `policy.locator` on cached rendered scenes (targets in world metres); the last tenth is held
-    out. Returns the held-out errors in cm (models.grounding.locator_errors_cm) and the final loss."""
+                progress: bool = True, offsets: bool = False) -> dict[str, float]:
+    """Train `policy.locator` (or, `offsets`, `policy.offset_locator` on gripper-relative targets, for
+    `hover_steps`) on cached rendered scenes (targets in world metres); the last tenth is held out.
+    Returns the held-out errors in cm (models.grounding.locator_errors_cm / offset_errors_cm) and the final loss."""
     n = len(scenes)
     n_fit = n - max(1, n // 10) if n >= 2 else n
-    loc = policy.locator
+    loc = policy.offset_locator if offsets else policy.locator
     params = list(loc.parameters())  # frozen outside this fit (VLAPolicy._set_trainable)
     for p in params:
         p.requires_grad_(True)
     try:
-        return _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, progress)
+        return _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, progress, offsets)
     finally:
         for p in params:
             p.requires_grad_(False)
 
 
-def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, progress) -> dict[str, float]:
+def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, progress, offsets) -> dict[str, float]:
     from tqdm.auto import tqdm
 
-    from anchoralign.models.grounding import locator_errors_cm, locator_loss
+    from anchoralign.models.grounding import locator_errors_cm, locator_loss, offset_errors_cm
 
     n = len(scenes)
     opt = torch.optim.AdamW(params, lr=cfg.locator_lr, weight_decay=cfg.weight_decay)
-    steps = int(cfg.locator_steps)
+    steps = int(cfg.hover_steps if offsets else cfg.locator_steps)
+    name = "offset_locator" if offsets else "locator"
     sched = lr_schedule(opt, OptimConfig(lr=cfg.locator_lr, schedule="cosine", min_lr_ratio=cfg.min_lr_ratio), steps)
     g = torch.Generator().manual_seed(int(cfg.seed))
     loc.train()
     window, last = [], float("nan")
-    bar = tqdm(range(steps), desc="locator warm-up", unit="step", disable=not progress)
+    bar = tqdm(range(steps), desc=f"{name} warm-up", unit="step", disable=not progress)
     for step in bar:
         idx = torch.randint(0, n_fit, (int(cfg.locator_batch_size),), generator=g)
         pred = loc(*scenes.locator_inputs(idx, loc.cfg.layers))
@@ -258,16 +270,19 @@ def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, pro
             window = []
             bar.set_postfix(loss=f"{last:.4f}")
             if log_fn is not None:
-                log_fn({"warmup/loss_locator": last}, step + 1)
+                log_fn({f"warmup/loss_{name}": last}, step + 1)
     held = torch.arange(n_fit, n)
-    errors = locator_errors_cm(locate(policy, scenes, idx=held), targets_m[held])
+    errors = (offset_errors_cm if offsets else locator_errors_cm)(locate(policy, scenes, idx=held, module=loc),
+                                                                  targets_m[held])
     return {**errors, "loss": last}
 
 
-def answer_frames(policy, pl_module, train: CachedContexts, val: CachedContexts | None) -> None:
+def answer_frames(policy, pl_module, train: CachedContexts, val: CachedContexts | None, source=None) -> None:
     """The locator's answers the head will read on the cached demo frames, as it reads them in
-    rollouts: every frame's own (`read_at: every`) or its episode's first frame's (`read_at: first`;
-    that table then also feeds finetuning, through `pl_module.set_episode_grounding`)."""
+    rollouts: every frame's own (`read_at: every`), its episode's first frame's (`read_at: first`), or
+    that refined by the wrist camera as the episode reached the frame (`refine_camera`; `source`, the
+    DataModule's EpisodeSource, gives the frames' raw proprio). The table of the last two also feeds
+    finetuning, through `pl_module.set_episode_grounding`."""
     from anchoralign.models.grounding import per_episode
 
     parts = [train] + ([] if val is None else [val])
@@ -275,17 +290,19 @@ def answer_frames(policy, pl_module, train: CachedContexts, val: CachedContexts 
         for p in parts:
             p.grounding = locate(policy, p)
         return
-    table = first_frame_answers(policy, parts)
+    table = episode_table(policy, parts, source)
     for p in parts:
-        p.grounding = per_episode(table, p.episode)
+        p.grounding = per_episode(table, p.episode, p.frame)
     if hasattr(pl_module, "set_episode_grounding"):
         pl_module.set_episode_grounding(table)
 
 
-def first_frame_answers(policy, parts: list[CachedContexts]) -> torch.Tensor:
-    """The first-frame table (models.grounding.first_frame_table) of these caches' episodes (train,
-    val): the locator reads only their frames 0."""
-    from anchoralign.models.grounding import first_frame_table
+def episode_table(policy, parts: list[CachedContexts], source=None) -> torch.Tensor:
+    """The answers a `read_at: first` policy acts on for these caches' episodes: the first-frame table
+    (models.grounding.first_frame_table, [E, 5]: the locator reads only frames 0), or with the wrist
+    refinement the per-frame one (models.grounding.episode_answers, [E, T, 5]: every cached frame's
+    OffsetLocator reading, in order, and its raw proprio from `source`)."""
+    from anchoralign.models.grounding import episode_answers, first_frame_table
 
     episode, frame, answers = [], [], []
     for p in parts:
@@ -293,18 +310,35 @@ def first_frame_answers(policy, parts: list[CachedContexts]) -> torch.Tensor:
         episode.append(p.episode[first])
         frame.append(p.frame[first])
         answers.append(locate(policy, p, idx=first))
-    return first_frame_table(torch.cat(episode), torch.cat(frame), torch.cat(answers))
+    table = first_frame_table(torch.cat(episode), torch.cat(frame), torch.cat(answers))
+    if not getattr(policy, "refines_locator", False):
+        return table
+    if source is None:
+        raise ValueError("policy.locator.refine_camera: the per-frame answers need the data's EpisodeSource (raw proprio)")
+    ep, fr = torch.cat([p.episode for p in parts]), torch.cat([p.frame for p in parts])
+    raw = raw_proprio(source, ep, fr)
+    offsets = torch.cat([locate(policy, p, module=policy.offset_locator) for p in parts])
+    return episode_answers(table, ep, fr, offsets, raw[:, :3], raw[:, 3:6], policy.locator.cfg)
 
 
-def first_frame_grounding(policy, datasets, crop_area: float | None = None, batch_size: int = 32) -> torch.Tensor:
-    """`first_frame_answers` of these ChunkDatasets' episodes, their first frames cached as the rollout
-    sees them; for runs that have no head warm-up."""
+def raw_proprio(source, episode: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+    """[N, 8] the frames' proprio as recorded (the normalised copy in a cache is clipped to q01/q99)."""
+    states = {int(e): torch.as_tensor(source.states(int(e)), dtype=torch.float32) for e in episode.unique().tolist()}
+    return torch.stack([states[int(e)][int(f)] for e, f in zip(episode.tolist(), frame.tolist())]) if len(episode) \
+        else torch.zeros(0, 8)
+
+
+def first_frame_grounding(policy, datasets, crop_area: float | None = None, batch_size: int = 32, source=None) -> torch.Tensor:
+    """`episode_table` of these ChunkDatasets' episodes, their first frames (with the wrist refinement:
+    all their frames) cached as the rollout sees them; for runs that have no head warm-up."""
     from torch.utils.data import Subset
 
-    parts = [cache_contexts(policy, DataLoader(Subset(ds, ds.first_frames().tolist()), batch_size=batch_size,
-                                               collate_fn=EvalViewCollate(crop_area)), "locate first frames", progress=False)
+    refines = getattr(policy, "refines_locator", False)
+    parts = [cache_contexts(policy, DataLoader(ds if refines else Subset(ds, ds.first_frames().tolist()),
+                                               batch_size=batch_size, collate_fn=EvalViewCollate(crop_area)),
+                            "locate first frames", progress=False)
              for ds in datasets]
-    return first_frame_answers(policy, parts)
+    return episode_table(policy, parts, source)
 
 
 class EvalViewCollate:
@@ -351,17 +385,26 @@ def cache_datamodule(policy, datamodule, cfg: HeadWarmupConfig, progress: bool =
     return concat(parts), val
 
 
-def cache_scenes(policy, datamodule, cfg: HeadWarmupConfig, progress: bool = True) -> tuple[CachedContexts, torch.Tensor]:
-    """Render `locator_scenes` tabletop scenes as the rollout sees them and cache them; (cache, targets in metres)."""
-    from anchoralign.data.grounding import render_scenes
+def cache_scenes(policy, datamodule, cfg: HeadWarmupConfig, progress: bool = True,
+                 hover: bool = False) -> tuple[CachedContexts, torch.Tensor, torch.Tensor]:
+    """Render `locator_scenes` tabletop scenes (`hover`: `hover_scenes` with the gripper above the target,
+    data.grounding.render_hover_scenes) as the rollout sees them and cache them; (cache, their
+    GROUNDING_FEATURES in metres, their raw proprio)."""
+    from anchoralign.data.grounding import render_hover_scenes, render_scenes
 
     sample = datamodule.train_set[0]
     aug = getattr(datamodule, "augment", None)
-    scenes = render_scenes(int(cfg.locator_scenes), datamodule.norm_stats, int(sample.actions.shape[0]),
-                           cameras=tuple(datamodule.source.camera_names), image_size=int(sample.images.shape[-1]),
-                           seed=int(cfg.seed), robot_noise=tuple(cfg.locator_robot_noise), progress=progress)
+    common = dict(norm_stats=datamodule.norm_stats, chunk_size=int(sample.actions.shape[0]),
+                  cameras=tuple(datamodule.source.camera_names), image_size=int(sample.images.shape[-1]),
+                  seed=int(cfg.seed), progress=progress)
+    if hover:
+        scenes = render_hover_scenes(int(cfg.hover_scenes), radius=float(cfg.hover_radius),
+                                     heights=policy.locator.cfg.refine_height, yaw_range=float(cfg.hover_yaw_range), **common)
+    else:
+        scenes = render_scenes(int(cfg.locator_scenes), robot_noise=tuple(cfg.locator_robot_noise), **common)
     loader = DataLoader(scenes, batch_size=int(cfg.cache_batch_size), collate_fn=EvalViewCollate(getattr(aug, "crop_area", None)))
-    return cache_contexts(policy, loader, "cache locator scenes", progress), torch.from_numpy(scenes.grounding)
+    return (cache_contexts(policy, loader, f"cache {'hover' if hover else 'locator'} scenes", progress),
+            torch.from_numpy(scenes.grounding), torch.from_numpy(scenes.proprio))
 
 
 class HeadWarmup(pl.Callback):
@@ -392,7 +435,7 @@ class HeadWarmup(pl.Callback):
 
         if getattr(policy, "locator", None) is not None:
             self.result.update(self._warm_locator(policy, dm, log_fn, trainer.is_global_zero))
-            answer_frames(policy, pl_module, train, val)
+            answer_frames(policy, pl_module, train, val, dm.source)
         t1 = time.perf_counter()
         before_val = head_l1(policy, val) if val is not None else float("nan")
         curve = fit_head(policy, train, self.cfg, log_fn, progress=trainer.is_global_zero)
@@ -417,7 +460,7 @@ class HeadWarmup(pl.Callback):
             raise ValueError(f"policy.locator learns from rendered tabletop scenes, but this data comes from "
                              f"{world!r} (data.benchmark): set policy.locator=null for data of another world")
         t0 = time.perf_counter()
-        scenes, targets = cache_scenes(policy, dm, self.cfg, progress)
+        scenes, targets, _ = cache_scenes(policy, dm, self.cfg, progress)
         t_cache = time.perf_counter() - t0
         res = fit_locator(policy, scenes, targets, self.cfg, log_fn, progress)
         out = {"locator_scenes": len(scenes), "locator_cache_s": round(t_cache, 1),
@@ -427,4 +470,23 @@ class HeadWarmup(pl.Callback):
         log.info("locator warm-up: %d scenes rendered + cached in %.0f s, %d steps in %.0f s; held-out target %.2f cm, "
                  "plate %.2f cm", len(scenes), t_cache, self.cfg.locator_steps, out["locator_train_s"],
                  res["target_xy_cm"], res["plate_xy_cm"])
+        if getattr(policy, "refines_locator", False) and self.cfg.hover_scenes:
+            out.update(self._warm_offset_locator(policy, dm, log_fn, progress))
+        return out
+
+    def _warm_offset_locator(self, policy, dm, log_fn, progress: bool) -> dict[str, float]:
+        """Render, cache and fit the wrist refinement's hover scenes; its held-out errors, logged."""
+        from anchoralign.models.grounding import gripper_offset
+
+        t0 = time.perf_counter()
+        scenes, targets, raw = cache_scenes(policy, dm, self.cfg, progress, hover=True)
+        t_cache = time.perf_counter() - t0
+        res = fit_locator(policy, scenes, gripper_offset(targets[:, :2], raw[:, :3], raw[:, 3:6]), self.cfg, log_fn,
+                          progress, offsets=True)
+        out = {"hover_scenes": len(scenes), "hover_cache_s": round(t_cache, 1),
+               "hover_train_s": round(time.perf_counter() - t0 - t_cache, 1),
+               **{f"offset_locator_heldout_{k}": v for k, v in res.items()}}
+        log_fn({f"warmup/offset_locator_heldout_{k}": v for k, v in res.items() if k != "loss"}, int(self.cfg.hover_steps))
+        log.info("offset locator warm-up: %d hover scenes rendered + cached in %.0f s, %d steps in %.0f s; held-out "
+                 "offset %.2f cm", len(scenes), t_cache, self.cfg.hover_steps, out["hover_train_s"], res["offset_xy_cm"])
         return out

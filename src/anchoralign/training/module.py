@@ -240,7 +240,8 @@ class AnchorAlignModule(pl.LightningModule):
                 raise ValueError("policy.locator.read_at=first reads each episode's first frame from the run's "
                                  "DataModule; fit with a datamodule, or set policy.locator.read_at=every")
             crop = getattr(getattr(dm, "augment", None), "crop_area", None)
-            self.set_episode_grounding(first_frame_grounding(self.policy, [d for d in sets if d is not None], crop))
+            self.set_episode_grounding(first_frame_grounding(self.policy, [d for d in sets if d is not None], crop,
+                                                             source=getattr(dm, "source", None)))
         # A pretrained backbone is loaded in eval mode; training runs in train mode (the frozen arm
         # keeps its backbone in eval through VLAPolicy.train, the anchor copy through AnchorTeacher.train).
         self.train()
@@ -257,7 +258,7 @@ class AnchorAlignModule(pl.LightningModule):
         if self.episode_grounding is None:
             raise RuntimeError("policy.locator.read_at=first but no first-frame answers were computed: "
                                "they are made at fit start (LightningModule.on_fit_start)")
-        return per_episode(self.episode_grounding, batch.episode_index).to(batch.proprio.device)
+        return per_episode(self.episode_grounding, batch.episode_index, batch.frame_index).to(batch.proprio.device)
 
     def training_step(self, batch: Batch, batch_idx: int):
         terms = self.compute_losses(batch)

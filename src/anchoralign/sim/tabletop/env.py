@@ -243,5 +243,36 @@ class TabletopEnv:
             return False
         return self._touching(set(self.bank.active_geoms(s.target)), {self.bank.plate_geom[s.target_plate]})
 
+    def joint_offsets_for_gripper(self, pos, yaw: float, tol: float = 1e-4, iters: int = 100) -> np.ndarray:
+        """[7] joint offsets from the home pose (a SceneSpec's `robot_noise`) that put the grip site at `pos`
+        (world, m) pointing straight down with its finger-closing axis at `yaw`: damped least squares on a
+        scratch copy of the model's state (nothing in the env moves). Raises when it does not get there."""
+        m, d = self.model, mujoco.MjData(self.model)
+        robot = self.task.robots[0]
+        home = self.task.home_qpos  # raises before the first reset
+        qi, vi = np.asarray(robot._ref_joint_pos_indexes), np.asarray(robot._ref_joint_vel_indexes)
+        d.qpos[qi] = home
+        x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        z = np.array([0.0, 0.0, -1.0])
+        goal_rot = np.stack([x, np.cross(z, x), z], axis=1)
+        site, jp, jr = robot.eef_site_id, np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        goal = np.asarray(pos, float)
+        for _ in range(int(iters)):
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            ep = goal - d.site_xpos[site]
+            q, er = np.zeros(4), np.zeros(3)
+            mujoco.mju_mat2Quat(q, (goal_rot @ d.site_xmat[site].reshape(3, 3).T).flatten())
+            mujoco.mju_quat2Vel(er, q, 1.0)
+            if np.linalg.norm(ep) < tol and np.linalg.norm(er) < 10 * tol:
+                return d.qpos[qi] - home
+            mujoco.mj_jacSite(m, d, jp, jr, site)
+            J = np.concatenate([jp[:, vi], jr[:, vi]])
+            d.qpos[qi] += J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), np.concatenate([ep, er]))
+            lo, hi = m.jnt_range[robot._ref_joint_indexes].T
+            d.qpos[qi] = np.clip(d.qpos[qi], lo, hi)
+        raise ValueError(f"the arm cannot put its gripper at {np.round(goal, 3).tolist()} with yaw {yaw:.2f} "
+                         f"(inverse kinematics {np.linalg.norm(ep) * 100:.1f} cm off after {iters} iterations)")
+
     def gripper_touching(self, i: int) -> bool:
         return self._touching(set(self.bank.active_geoms(i)), set(self._grip_geoms))

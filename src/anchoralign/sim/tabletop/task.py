@@ -96,6 +96,13 @@ class TabletopTask(SingleArmEnv):
         """Takes effect at the next reset()."""
         self.scene = scene
 
+    @property
+    def home_qpos(self) -> np.ndarray:
+        """The arm's joint positions before a scene's `robot_noise` (known after the first reset)."""
+        if not hasattr(self, "_base_init_qpos"):
+            raise RuntimeError("reset the env once before reading the arm's home pose")
+        return self._base_init_qpos.copy()
+
     def _reset_internal(self):
         robot = self.robots[0]
         if not hasattr(self, "_base_init_qpos"):
