@@ -19,7 +19,8 @@ def test_ddp_two_gloo_processes_with_an_all_stationary_rank(tmp_path: Path, tiny
     # The fixture fits hand-made chunks through a plain DataLoader: no DataModule whose episodes' first
     # frames the locator could read (read_at=first refuses that, saying so), so it reads every frame.
     run([REPO / "tests" / "fixtures" / "ddp_objective.py", out, tiny_dataset, "+experiment=anchor_align",
-         "trainer.strategy=ddp", "trainer.max_steps=3", "data.batch_size=2", "policy.locator.read_at=every"], timeout=900)
+         "trainer.strategy=ddp", "trainer.max_steps=3", "data.batch_size=2", "policy.locator.read_at=every",
+         "policy.locator.refine_camera=null"], timeout=900)
     res = json.loads(out.read_text())
     assert res["world_size"] == 2 and res["strategy"] == "DDPStrategy" and res["find_unused_parameters"] is False
     assert "lambda_anchor=0.1" in res["objective"] and "lambda_align=0.02" in res["objective"]

@@ -129,15 +129,19 @@ def test_flop_model_equals_torch_flop_counter_on_the_tiny_policy(tiny_arms):
     # a locator read in every step (read_at=every), on one camera's tokens or on all
     from dataclasses import replace
 
-    cfg = policy.locator.cfg
+    from anchoralign.models.grounding import TargetLocator
+
+    loc = policy.locator
     try:
-        for camera in (0, None):
-            policy.locator.cfg = replace(cfg, read_at="every", camera=camera)
+        for camera in (0, None):  # (read_at=every has no wrist refinement; token slots are per camera count)
+            cfg = replace(loc.cfg, read_at="every", camera=camera, refine_camera=None, token_positions=False)
+            policy.locator = TargetLocator(policy.hidden_size, int(policy.backbone.num_layers), cfg,
+                                           int(policy.backbone.num_cameras))
             s = F.shape_of(policy, B, prefix - policy.backbone.num_vision_tokens)
             assert s.locator_cameras == (1 if camera == 0 else policy.backbone.num_cameras)
             assert _counted(lambda: policy(batch)) == pytest.approx(_no_backbone_attention(F.step_flops(s), 0), rel=1e-9)
     finally:
-        policy.locator.cfg = cfg
+        policy.locator = loc
 
 
 def test_two_step_run_writes_the_schema(tmp_path):

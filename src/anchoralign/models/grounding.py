@@ -103,7 +103,7 @@ class LocatorConfig:
             if int(self.refine_camera) < 0 or self.refine_camera == self.camera or self.read_at != "first":
                 raise ValueError(f"policy.locator.refine_camera={self.refine_camera} needs a camera index >= 0 other than "
                                  f"policy.locator.camera={self.camera}, and read_at=first (it refines the first answer), "
-                                 f"got read_at={self.read_at!r}")
+                                 f"got read_at={self.read_at!r}; set policy.locator.refine_camera=null to read at every step")
             if not self.refine_radius > 0 or not lo < hi:
                 raise ValueError(f"policy.locator.refine_radius must be > 0 (m) and refine_height a range [lo, hi] (m above "
                                  f"the table top) with lo < hi; got {self.refine_radius}, {list(self.refine_height)}")
@@ -254,8 +254,11 @@ def episode_answers(first: torch.Tensor, episode: torch.Tensor, frame: torch.Ten
     """[E, T, 5] what a refining policy acts on at every frame of every episode: `refine_answer` applied
     frame by frame from each episode's first answer (`first`, a first_frame_table), as a rollout applies
     it. Inputs per cached frame (any order, duplicates allowed); frames absent from them are NaN."""
-    E, T = first.shape[0], int(frame.max()) + 1 if len(frame) else 0
     ep, fr = episode.long(), frame.long()
+    T = int(fr.max()) + 1 if len(fr) else 0
+    if len(ep) and int(ep.max()) >= first.shape[0]:  # episodes without a first answer: NaN rows, refused when read
+        first = torch.cat([first, torch.full((int(ep.max()) + 1 - first.shape[0], first.shape[1]), float("nan"))])
+    E = first.shape[0]
     dense = {k: torch.zeros(E, T, v.shape[1]) for k, v in (("off", offset), ("pos", eef_pos), ("aa", eef_axis_angle))}
     for k, v in (("off", offset), ("pos", eef_pos), ("aa", eef_axis_angle)):
         dense[k][ep, fr] = v.float()

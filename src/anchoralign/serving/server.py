@@ -10,8 +10,8 @@ Protocol (openpi's `WebsocketPolicyServer`, which `openpi-client` speaks):
   raises it as RuntimeError). Unlike openpi, which closes the connection after any error, the
   connection stays open: the next request on it is served;
 - a policy that reads its target locator on the episode's first observation (metadata
-  ``"episode_state": true``; models/grounding.py, ``read_at: first``) keeps that reading per
-  connection: a request with ``"anchoralign/reset": True`` starts a new episode (that observation
+  ``"episode_state": true``; models/grounding.py, ``read_at: first``) keeps that reading, and
+  the wrist refinement's latest answer (``refine_camera``), per connection: a request with ``"anchoralign/reset": True`` starts a new episode (that observation
   is read), as does a connection's first request. The package's client sends it after `reset()`;
   another client must send it at each episode start, or open a new connection per episode;
 - ``Authorization: Api-Key <key>`` is required when a key is configured (401 otherwise), and
