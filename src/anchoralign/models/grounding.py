@@ -25,9 +25,10 @@ table; a wrist token's table position depends on the arm's pose), and by default
 on its first observation (`read_at: first`): mid-episode the arm hides the target from the front
 camera and the answer was 9-11 cm off (experiments/README.md, "locator_reads").
 
-The wrist refinement (`refine_camera`, docs/design.md §6.9): the front camera's 8 x 8 token grid puts
-the first-frame answer ~2.4 cm off the target on held-out scenes, and BC handed positions 2 cm off
-succeeds 62 % where exact ones give 80 %. Once the gripper hovers near that answer, the target sits
+Token positions (`token_positions`): a token's features say little of where in the image it sits, so
+a learnt x/y per token slot is added to what each token predicts (held out 2.34 -> 1.26 cm on the
+front camera). The wrist refinement (`refine_camera`, docs/design.md §6.9): BC handed positions 1 cm
+off succeeds 74 % where exact ones give 80 %. Once the gripper hovers near that answer, the target sits
 in the wrist camera's view, a few tokens wide. `OffsetLocator` points at the wrist camera's tokens
 the same way and predicts where the target is relative to the gripper, in the gripper's heading
 frame (the wrist camera turns with the hand); it learns from rendered scenes with the arm placed
