@@ -250,26 +250,29 @@ class PolicyFramePredictor:
         frames = np.asarray(frames)
         g = self._episode_grounding(ep)
         # a refining locator's answer at a frame depends on the frames before it, as in a rollout: every
-        # frame from 0 is read in order (models.grounding.refine_answer), then the asked ones are kept
+        # frame from 0 is read in order (models.grounding.episode_answers), then the asked ones are kept
         refine = bool(getattr(self.policy, "refines_locator", False)) and len(frames) > 0
         run = np.arange(int(frames.max()) + 1) if refine else frames
         raw = torch.as_tensor(np.asarray(self.source.states(ep), np.float32)) if refine else None
-        state, out = g, []
+        out, read = [], []
         for sel, b in self._batches(ep, run):
             first = None if g is None else g.expand(len(b.instructions), -1)
             if not refine:
                 pred = self.policy.predict_actions(b.images, b.instructions, b.proprio, first)
+                out.append(self.stats.unnormalize_action(pred.float().cpu().numpy()))
             else:
-                from anchoralign.models.grounding import refine_answer
-
                 o, ctx, _ = self.policy.encode(b.images, b.instructions, b.proprio, grounding=first)
-                offsets, answers = self.policy.read_offset(o, ctx), []
-                for i, f in enumerate(sel):
-                    p = raw[int(f)][None].to(offsets.device)
-                    state = refine_answer(g, state, offsets[i:i + 1], p[:, :3], p[:, 3:6], self.policy.locator.cfg)
-                    answers.append(state)
-                pred = self.policy.action_head.predict(self.policy.with_grounding(ctx, b.proprio, torch.cat(answers)))
-            out.append(self.stats.unnormalize_action(pred.float().cpu().numpy()))
+                read.append((sel, b, ctx, self.policy.read_offset(o, ctx)))
+        if refine:  # the answers frame by frame, by the rule the warm-up's table and rollouts use
+            from anchoralign.models.grounding import episode_answers
+
+            off = torch.cat([r[3] for r in read]).cpu()
+            table = episode_answers(g.cpu(), torch.zeros(len(run), dtype=torch.long), torch.as_tensor(run), off,
+                                    raw[run, :3], raw[run, 3:6], self.policy.locator.cfg)[0]
+            for sel, b, ctx, _ in read:
+                answers = table[torch.as_tensor(sel)].to(b.proprio.device)
+                pred = self.policy.action_head.predict(self.policy.with_grounding(ctx, b.proprio, answers))
+                out.append(self.stats.unnormalize_action(pred.float().cpu().numpy()))
         chunks = np.concatenate(out).astype(np.float64)
         return chunks[frames] if refine else chunks
 
