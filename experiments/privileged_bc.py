@@ -91,12 +91,24 @@ def collect_privileged(n_episodes: int, seed: int = 0, max_steps: int = 150, pro
                            time.perf_counter() - t0)
 
 
+def mlp_inputs(proprio: np.ndarray, features: np.ndarray, relative: bool = False) -> np.ndarray:
+    """[N, D] the MLP's input: proprio + features, and with `relative` also the target's and the plate's
+    x/y minus the gripper's (what the controller must close; an MLP on absolute positions learns the
+    subtraction from the demos)."""
+    parts = [proprio, features]
+    if relative:
+        eef = proprio[..., :2]
+        parts += [features[..., 0:2] - eef, features[..., 3:5] - eef]
+    return np.concatenate(parts, -1).astype(np.float32)
+
+
 class PrivilegedMLP(nn.Module):
     """(proprio, privileged features) -> [K, 7] action chunk; inputs z-scored with the demos' stats."""
 
     def __init__(self, in_dim: int, chunk_size: int, width: int = 256):
         super().__init__()
         self.chunk_size = chunk_size
+        self.relative = False  # mlp_inputs(..., relative): set by fit
         self.register_buffer("mean", torch.zeros(in_dim))
         self.register_buffer("std", torch.ones(in_dim))
         self.net = nn.Sequential(nn.Linear(in_dim, width), nn.GELU(), nn.Linear(width, width), nn.GELU(),
@@ -107,13 +119,14 @@ class PrivilegedMLP(nn.Module):
 
 
 def fit(demos: PrivilegedDemos, chunk_size: int = 8, steps: int = 4000, batch_size: int = 256, lr: float = 1e-3,
-        seed: int = 0) -> tuple[PrivilegedMLP, float]:
+        seed: int = 0, relative: bool = False) -> tuple[PrivilegedMLP, float]:
     """Train the MLP with L1 on the chunks; returns (model, final training L1 over all frames)."""
     g = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
-    x = torch.from_numpy(np.concatenate([demos.proprio, demos.features], 1))
+    x = torch.from_numpy(mlp_inputs(demos.proprio, demos.features, relative))
     y = torch.from_numpy(demos.chunks(chunk_size))
     model = PrivilegedMLP(x.shape[1], chunk_size)
+    model.relative = relative
     model.mean.copy_(x.mean(0))
     model.std.copy_(x.std(0) + 1e-6)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
@@ -145,7 +158,8 @@ class PrivilegedBCPolicy:
 
     @torch.no_grad()
     def act_chunk(self, obs) -> np.ndarray:
-        x = np.concatenate([np.asarray(obs.proprio, np.float32), scene_features(self.env.scene) + self.offset])
+        x = mlp_inputs(np.asarray(obs.proprio, np.float32), scene_features(self.env.scene) + self.offset,
+                       self.model.relative)
         return self.model(torch.from_numpy(x)[None])[0].numpy()
 
 
@@ -158,16 +172,18 @@ class PrivilegedBCFactory:
     chunk_size: int
     name: str = "privileged_bc"
     noise_cm: float = 0.0
+    relative: bool = False
 
     def __call__(self, env) -> PrivilegedBCPolicy:
         model = PrivilegedMLP(self.in_dim, self.chunk_size)
         model.load_state_dict(self.state)
+        model.relative = self.relative
         return PrivilegedBCPolicy(model.eval(), env, self.noise_cm, seed=0)
 
 
 def factory_for(model: PrivilegedMLP, noise_cm: float = 0.0) -> PrivilegedBCFactory:
     return PrivilegedBCFactory({k: v.clone() for k, v in model.state_dict().items()}, int(model.mean.numel()),
-                               model.chunk_size, noise_cm=noise_cm)
+                               model.chunk_size, noise_cm=noise_cm, relative=getattr(model, "relative", False))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -185,6 +201,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--noise-cm", default="0",
                     help="comma-separated perception errors to test: a fixed per-episode offset of the target's and "
                          "the plate's x/y with this RMS length (cm); each is rolled out with the largest demo count's MLP")
+    ap.add_argument("--relative", action="store_true",
+                    help="also hand the MLP the target's and the plate's x/y minus the gripper's")
     args = ap.parse_args(argv)
     counts = sorted({int(c) for c in args.demos.split(",")})
     if counts[0] < 1:
@@ -195,7 +213,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = []
     for n in counts:
         t0 = time.perf_counter()
-        model, l1 = fit(demos.first(n), chunk_size=args.chunk_size, steps=args.steps, seed=args.seed)
+        model, l1 = fit(demos.first(n), chunk_size=args.chunk_size, steps=args.steps, seed=args.seed,
+                        relative=args.relative)
         res = evaluate(factory_for(model), "tabletop", episodes=args.episodes, workers=args.workers,
                        replan_every=args.replan_every, progress=True, checkpoint_name=f"privileged_bc_{n}",
                        measure_alignment=False, seed=args.eval_seed)
@@ -210,7 +229,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows.append({"demos": n, "noise_cm": cm, "frames": rows[-1]["frames"], "train_l1": l1,
                      "success": float(res.summary["pooled"]), "episodes": args.episodes})
     replan = f"replan every {args.replan_every}" if args.replan_every else f"open-loop chunks of {args.chunk_size}"
-    print(f"\nprivileged BC on tabletop ({args.episodes} episodes, {replan}, {args.steps} steps)")
+    inputs = "absolute + relative positions" if args.relative else "absolute positions"
+    print(f"\nprivileged BC on tabletop ({args.episodes} episodes, {replan}, {args.steps} steps, {inputs})")
     print("| demos | perception error (cm) | frames | train L1 | success |\n|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['demos']} | {r.get('noise_cm', 0):g} | {r['frames']} | {r['train_l1']:.4f} | {r['success']:.0%} |")

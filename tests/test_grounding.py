@@ -422,3 +422,26 @@ def test_token_positions_add_each_slots_learnt_xy_to_what_its_token_predicts():
         TargetLocator(d, 1, LocatorConfig(token_positions=True), 1, None)
     with pytest.raises(ValueError, match="6 token slots, got 5"):
         TargetLocator(d, 1, LocatorConfig(token_positions=True, camera=None), 1, slots)(torch.zeros(1, 5, d), torch.zeros(1, d))
+
+
+def test_the_head_reads_the_answer_relative_to_the_gripper():
+    """policy.locator.relative: the answer's target and plate x/y minus the gripper's, the gripper's read back
+    out of the normalised proprio through the run's bounds; refused until the bounds are set."""
+    p = _located_policy("first", relative=True)
+    answer = torch.tensor([[1.0, -2.0, 0.5, 3.0, 0.25]])
+    proprio = torch.zeros(1, 8)
+    proprio[0, :2] = torch.tensor([-1.0, 0.5])  # q01 of x; 3/4 of the way from q01 to q99 in y
+    with pytest.raises(RuntimeError, match="set_proprio_bounds"):
+        p.answer_features(proprio, answer)
+    p.set_proprio_bounds([0.1, -0.2, 0, 0, 0, 0, 0, 0], [0.3, 0.2, 1, 1, 1, 1, 1, 1])
+    eef = torch.tensor([0.1, 0.1]) * GROUNDING_SCALE  # metres -> answer units
+    want = torch.cat([answer[0], answer[0, :2] - eef, answer[0, 3:5] - eef])
+    torch.testing.assert_close(p.answer_features(proprio, answer)[0], want)
+    assert p.locator_projector.in_features == 9
+    assert p.proprio_token(proprio, answer).shape == (1, 1, p.hidden_size)
+    assert "proprio_xy_bounds" in p.state_dict()  # checkpoints and exports carry them
+    with pytest.raises(ValueError, match="q99 > q01"):
+        p.set_proprio_bounds([0.3, 0.2] + [0] * 6, [0.1, -0.2] + [1] * 6)
+    plain = _located_policy("first")
+    torch.testing.assert_close(plain.answer_features(proprio, answer), answer)
+    assert plain.locator_projector.in_features == 5

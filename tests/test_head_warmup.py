@@ -129,7 +129,7 @@ def test_train_py_warms_a_refining_locator_and_finetunes_on_its_per_frame_answer
                                              "callbacks.head_warmup.locator_batch_size=4",
                                              "callbacks.head_warmup.hover_scenes=6",
                                              "callbacks.head_warmup.hover_steps=30",
-                                             "policy.locator.refine_camera=1"]))
+                                             "policy.locator.refine_camera=1", "policy.locator.relative=true"]))
     m = run_main(cfg)
     assert m["global_step"] == 3
     scalars = read_scalars(tmp_path / "tb")
@@ -141,6 +141,9 @@ def test_train_py_warms_a_refining_locator_and_finetunes_on_its_per_frame_answer
     assert bool(table[:, 0].isfinite().all())  # every episode's first frame has its answer
     lp = load_policy(next(tmp_path.rglob("export")))
     assert lp.policy.refines_locator  # the export rebuilds the refinement
+    # and carries the proprio bounds its relative reading un-normalises the gripper with (the run's own)
+    want = torch.tensor([lp.norm_stats.proprio_q01[:2], lp.norm_stats.proprio_q99[:2]], dtype=torch.float32)
+    torch.testing.assert_close(lp.policy.proprio_xy_bounds, want)
 
 
 from test_train import dataset  # noqa: E402,F401  (the synthetic LeRobot dataset fixture)

@@ -52,3 +52,23 @@ def test_perception_noise_is_one_offset_per_episode_of_the_given_size():
     rms_cm = np.sqrt((o[:, :2] ** 2).sum(1).mean()) * 100
     assert 1.8 < rms_cm < 2.2, rms_cm
     assert np.all(factory_for(model)(env).offset == 0)
+
+
+def test_relative_inputs_add_the_target_and_plate_minus_the_gripper():
+    """`--relative`: the MLP also reads the target's and the plate's x/y minus the gripper's, in fit and in
+    the rollout policy the factory builds."""
+    from experiments.privileged_bc import PrivilegedMLP, mlp_inputs
+
+    proprio = np.array([[0.1, -0.2, 1.0, 0, 0, 0, 0.04, 0.04]], np.float32)
+    feats = np.array([[0.3, 0.1, 0.05, -0.1, 0.2]], np.float32)
+    x = mlp_inputs(proprio, feats, relative=True)
+    np.testing.assert_allclose(x[0, 13:], [0.2, 0.3, -0.2, 0.4], atol=1e-6)
+    assert mlp_inputs(proprio, feats).shape == (1, 13)
+    d = PrivilegedDemos(np.repeat(proprio, 4, 0), np.repeat(feats, 4, 0), np.zeros((4, 7), np.float32),
+                        np.array([0, 0, 1, 1]), 0.0)
+    model, _ = fit(d, chunk_size=2, steps=2, relative=True)
+    assert model.mean.numel() == 17 and model.relative
+    env = type("Env", (), {"scene": sample_scene(0, split="train", n_objects=(3, 4), n_plates=1)})()
+    policy = factory_for(model)(env)
+    assert policy.model.relative and policy.act_chunk(type("Obs", (), {"proprio": proprio[0]})()).shape == (2, 7)
+    assert not factory_for(PrivilegedMLP(13, 2))(env).model.relative

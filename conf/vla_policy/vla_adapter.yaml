@@ -23,3 +23,4 @@ locator:
   refine_camera: 1           # the wrist camera
   refine_radius: 0.06        # m (x/y) from the first answer
   refine_height: [0.07, 0.14]  # m above the table top (the expert hovers at 0.11)
+  relative: false            # the head also reads the target's and the plate's x/y minus the gripper's

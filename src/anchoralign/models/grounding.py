@@ -50,6 +50,8 @@ import torch
 from torch import nn
 
 GROUNDING_FEATURES = ("target_x", "target_y", "target_height", "plate_x", "plate_y")
+# what `policy.locator.relative` adds to the head's reading of the answer (same units)
+RELATIVE_FEATURES = ("target_x - gripper_x", "target_y - gripper_y", "plate_x - gripper_x", "plate_y - gripper_y")
 GROUNDING_SCALE = 10.0
 
 
@@ -81,6 +83,11 @@ class LocatorConfig:
     refine_camera: int | None = None
     refine_radius: float = 0.06
     refine_height: tuple[float, float] = (0.07, 0.14)
+    # the head also reads the answer relative to the gripper: the target's and the plate's x/y minus the
+    # gripper's (RELATIVE_FEATURES), the gripper's from the normalised proprio through the run's proprio
+    # bounds (VLAPolicy.set_proprio_bounds). In rollouts of the absolute-only head the gripper closed
+    # 2.6 cm (median) from the head's own answer; the head had to learn the subtraction from 100 demos.
+    relative: bool = False
 
     @property
     def layers(self) -> tuple[int, ...]:

@@ -31,7 +31,15 @@ from anchoralign.data.schema import ACTION_DIM, PROPRIO_DIM, Batch
 from anchoralign.models.action_tokens import ActionTokenRows
 from anchoralign.models.align_head import AlignHead
 from anchoralign.models.backbones.base import BackboneOutput, VLMBackbone
-from anchoralign.models.grounding import GROUNDING_FEATURES, LocatorConfig, OffsetLocator, TargetLocator, instruction_code
+from anchoralign.models.grounding import (
+    GROUNDING_FEATURES,
+    GROUNDING_SCALE,
+    RELATIVE_FEATURES,
+    LocatorConfig,
+    OffsetLocator,
+    TargetLocator,
+    instruction_code,
+)
 from anchoralign.models.heads.base import ActionHead, HeadContext, HeadLoss
 
 FINETUNE_MODES = ("lora", "full", "frozen")
@@ -99,7 +107,11 @@ class VLAPolicy(nn.Module):
             per_camera = getattr(backbone, "num_vision_tokens", None)  # fixed-resolution towers only (not Qwen2.5-VL)
             per_camera = None if per_camera is None else int(per_camera) // cams
             self.locator = TargetLocator(d, int(backbone.num_layers), lcfg, cams, per_camera)
-            self.locator_projector = nn.Linear(len(GROUNDING_FEATURES), d)
+            self.locator_projector = nn.Linear(len(GROUNDING_FEATURES) + len(RELATIVE_FEATURES) * lcfg.relative, d)
+            if lcfg.relative:
+                # the gripper's x/y bounds [q01, q99] of the run's proprio normalisation (rows), to read the raw
+                # gripper position back out of the normalised proprio; NaN until set_proprio_bounds
+                self.register_buffer("proprio_xy_bounds", torch.full((2, 2), float("nan")))
             if lcfg.refines:  # the wrist refinement of the first answer (models/grounding.py)
                 self.offset_locator = OffsetLocator(d, int(backbone.num_layers), lcfg, cams, per_camera)
         self._set_trainable()
@@ -227,6 +239,37 @@ class VLAPolicy(nn.Module):
         """[B, d] what the locator reads of the instruction (models/grounding.py), detached."""
         return instruction_code(out.inputs_embeds.detach(), out.text_mask)
 
+    @property
+    def reads_answer_relative(self) -> bool:
+        """The head reads the answer relative to the gripper too (`policy.locator.relative`)."""
+        return self.locator is not None and self.locator.cfg.relative
+
+    def set_proprio_bounds(self, q01, q99) -> None:
+        """The run's proprio normalisation bounds (NormStats.proprio_q01 / proprio_q99): a relative reading
+        (`policy.locator.relative`) un-normalises the gripper's x/y with them. Kept in the state dict, so
+        checkpoints and exports carry them."""
+        if not self.reads_answer_relative:
+            return
+        lo, hi = (torch.as_tensor(v, dtype=torch.float32).flatten()[:2] for v in (q01, q99))
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all() and (hi > lo).all()):
+            raise ValueError(f"the proprio bounds must be finite with q99 > q01 on the gripper's x/y, got {lo.tolist()}, "
+                             f"{hi.tolist()}")
+        self.proprio_xy_bounds.copy_(torch.stack([lo, hi]).to(self.proprio_xy_bounds.device))
+
+    def answer_features(self, proprio: torch.Tensor, grounding: torch.Tensor) -> torch.Tensor:
+        """[B, 5 (+4)] what the head reads of the answer: GROUNDING_FEATURES, and with `policy.locator.relative`
+        the RELATIVE_FEATURES. The gripper's x/y come from the normalised proprio, which is clipped at the
+        bounds: beyond them (1 % of demo frames per side) the relative reading is short by the overshoot."""
+        g = grounding.detach().to(proprio.dtype)
+        if not self.reads_answer_relative:
+            return g
+        b = self.proprio_xy_bounds.to(proprio.dtype)
+        if not torch.isfinite(b).all():
+            raise RuntimeError("policy.locator.relative needs the run's proprio bounds: call policy.set_proprio_bounds("
+                               "norm_stats.proprio_q01, norm_stats.proprio_q99) (training does it from the datamodule)")
+        eef = ((proprio[:, :2] + 1) / 2 * (b[1] - b[0]) + b[0]) * GROUNDING_SCALE
+        return torch.cat([g, g[:, 0:2] - eef, g[:, 3:5] - eef], dim=1)
+
     def proprio_token(self, proprio: torch.Tensor, grounding: torch.Tensor | None = None) -> torch.Tensor:
         """[B, 1, d]: the projected proprio, plus the projected locator answer (detached: L_action
         does not move the locator, which learns where things are from its own labels)."""
@@ -234,7 +277,7 @@ class VLAPolicy(nn.Module):
         if not self.use_proprio:
             p = torch.zeros_like(p)
         if grounding is not None:
-            p = p + self.locator_projector(grounding.detach().to(p.dtype)).unsqueeze(1)
+            p = p + self.locator_projector(self.answer_features(proprio, grounding)).unsqueeze(1)
         return p
 
     def forward(self, batch: Batch, action_token_inputs: torch.Tensor | None = None,

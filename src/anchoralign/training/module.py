@@ -229,6 +229,16 @@ class AnchorAlignModule(pl.LightningModule):
             self.log(f"{split}/{k}", v.detach().float(), on_step=on_step, on_epoch=not on_step,
                      prog_bar=k in ("loss", "loss_action", "align_acc"), batch_size=batch_size, sync_dist=not on_step)
 
+    def setup(self, stage: str) -> None:
+        # Before the callbacks' on_fit_start (the head warm-up): a head that reads the answer relative to the
+        # gripper un-normalises the proprio with the bounds this run normalises it with.
+        if self.policy.reads_answer_relative:
+            stats = self._run_norm_stats()
+            if stats is None:
+                raise ValueError("policy.locator.relative needs the run's proprio normalisation: fit with a datamodule "
+                                 "that computes norm_stats, or pass norm_stats to the module")
+            self.policy.set_proprio_bounds(stats.proprio_q01, stats.proprio_q99)
+
     def on_fit_start(self) -> None:
         # The head warm-up (a callback: its hook runs first) or the resumed checkpoint usually set it.
         if self.policy.reads_locator_once and self.episode_grounding is None:
@@ -284,10 +294,15 @@ class AnchorAlignModule(pl.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # ------------------------------------------------------------------ checkpoint payload
-    def on_save_checkpoint(self, checkpoint: dict) -> None:
+    def _run_norm_stats(self) -> NormStats | None:
+        """The module's own normalisation stats, else its trainer's datamodule's (after its setup)."""
         stats = self.norm_stats
         if stats is None and self._trainer is not None and getattr(self.trainer, "datamodule", None) is not None:
             stats = getattr(self.trainer.datamodule, "norm_stats", None)
+        return stats
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        stats = self._run_norm_stats()
         checkpoint[CKPT_KEY] = {
             "config": self.run_config,
             "norm_stats": None if stats is None else stats.to_dict(),

@@ -160,10 +160,11 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     t_train = time.perf_counter() - t0
     losses = _final_scalars(trainer)
-    # last.ckpt = the final state (ModelCheckpoint writes it only on its periodic saves).
+    # last.ckpt = the final state (ModelCheckpoint writes it only on its periodic saves), optimiser and loops
+    # included so that it resumes (weights_only=False said outright: Lightning logs its default otherwise).
     ckpt_cbs = [c for c in callbacks if isinstance(c, pl.pytorch.callbacks.ModelCheckpoint) and c.dirpath]
     if ckpt_cbs:
-        trainer.save_checkpoint(str(Path(ckpt_cbs[0].dirpath) / "last.ckpt"))
+        trainer.save_checkpoint(str(Path(ckpt_cbs[0].dirpath) / "last.ckpt"), weights_only=False)
 
     # --- export ---------------------------------------------------------------------------
     # the fitted FAST tokenizer (a resumed run: the checkpoint's) goes beside the weights, export/fast_tokenizer/
