@@ -73,6 +73,7 @@ def main(argv=None) -> None:
     dm.prepare_data()
     dm.setup("fit")
     policy = build_policy(cfg).eval()
+    policy.set_proprio_bounds(dm.norm_stats.proprio_q01, dm.norm_stats.proprio_q99)  # policy.locator.relative
     wcfg = HeadWarmupConfig(steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed)
     t0 = time.perf_counter()
     train, val = cache_datamodule(policy, dm, wcfg)

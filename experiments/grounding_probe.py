@@ -146,7 +146,9 @@ def frozen_run(overrides, num_workers: int = 1):
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("fit")
-    return cfg, dm, build_policy(cfg).eval()
+    policy = build_policy(cfg).eval()
+    policy.set_proprio_bounds(dm.norm_stats.proprio_q01, dm.norm_stats.proprio_q99)  # policy.locator.relative
+    return cfg, dm, policy
 
 
 def encode_all(args) -> dict:

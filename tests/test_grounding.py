@@ -440,8 +440,20 @@ def test_the_head_reads_the_answer_relative_to_the_gripper():
     assert p.locator_projector.in_features == 9
     assert p.proprio_token(proprio, answer).shape == (1, 1, p.hidden_size)
     assert "proprio_xy_bounds" in p.state_dict()  # checkpoints and exports carry them
-    with pytest.raises(ValueError, match="q99 > q01"):
+    with pytest.raises(ValueError, match="q99 >= q01"):
         p.set_proprio_bounds([0.3, 0.2] + [0] * 6, [0.1, -0.2] + [1] * 6)
+    # a rollout reads the gripper back with the stats it normalises the proprio with
+    from _policy_inputs import stats
+    from anchoralign.models.rollout import VLARolloutPolicy
+
+    r = VLARolloutPolicy(_located_policy("first", relative=True), stats(), {"cameras": ["front", "wrist"], "image_size": 64})
+    torch.testing.assert_close(r.policy.proprio_xy_bounds[:, 0], torch.tensor([stats().proprio_q01[0], stats().proprio_q99[0]],
+                                                                              dtype=torch.float32))
+    from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
+
+    m = AnchorAlignModule(_located_policy("first", relative=True), ObjectiveConfig(lambda_anchor=0.0), OptimConfig(),
+                          norm_stats=stats())
+    assert bool(m.policy.proprio_xy_bounds.isfinite().all())  # a module given the stats (no trainer) sets them
     plain = _located_policy("first")
     torch.testing.assert_close(plain.answer_features(proprio, answer), answer)
     assert plain.locator_projector.in_features == 5

@@ -23,4 +23,5 @@ locator:
   refine_camera: 1           # the wrist camera
   refine_radius: 0.06        # m (x/y) from the first answer
   refine_height: [0.07, 0.14]  # m above the table top (the expert hovers at 0.11)
-  relative: false            # the head also reads the target's and the plate's x/y minus the gripper's
+  relative: true             # the head also reads the target's and the plate's x/y minus the gripper's:
+                             # 60 -> 70/100 at benchmark seed 1, 50 -> 60/100 at seed 2 (experiments/README.md)

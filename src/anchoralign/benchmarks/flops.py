@@ -85,6 +85,7 @@ class StepShape:
     locator_cameras: int = 0  # the cameras whose vision tokens it points at in a training step; 0: it is not
     # run per step (read_at: first: the step reads its episode's answer from a table)
     locator_layers: int = 1  # decoder layers whose states it reads side by side (policy.locator.token_layer)
+    locator_features: int = 5  # what its projector reads of the answer (+4 with policy.locator.relative)
 
     @property
     def patches(self) -> int:
@@ -242,7 +243,7 @@ def step_flops(s: StepShape, align_trains: bool = False) -> Flops:
         f.add("locator", *linear(B, d.hidden, w, "frozen", in_grad=False, out_grad=False))  # height
         f.add("locator", *linear(B, w, 1, "frozen", in_grad=False, out_grad=False))
     if s.locator_width:  # its projector into the proprio token, whose weight trains on a detached input
-        f.add("locator", *linear(B, 5, d.hidden, "full", in_grad=False))
+        f.add("locator", *linear(B, s.locator_features, d.hidden, "full", in_grad=False))
     # Align head: W_proj then the frozen LM head on h_pre; logits are computed in every arm,
     # the backward only runs when L_align trains.
     f.add("align", *linear(B, d.hidden, d.hidden, "full", in_grad=grad, out_grad=align_trains))
@@ -316,6 +317,7 @@ def shape_of(policy, batch: int, text_tokens: int) -> StepShape:
         locator_cameras=0 if policy.locator is None or policy.reads_locator_once else
         (bb.num_cameras if policy.locator.cfg.camera is None else 1),
         locator_layers=1 if policy.locator is None else len(policy.locator.cfg.layers),
+        locator_features=5 if policy.locator is None else int(policy.locator_projector.in_features),
     )
 
 

@@ -251,8 +251,8 @@ class VLAPolicy(nn.Module):
         if not self.reads_answer_relative:
             return
         lo, hi = (torch.as_tensor(v, dtype=torch.float32).flatten()[:2] for v in (q01, q99))
-        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all() and (hi > lo).all()):
-            raise ValueError(f"the proprio bounds must be finite with q99 > q01 on the gripper's x/y, got {lo.tolist()}, "
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all() and (hi >= lo).all()):
+            raise ValueError(f"the proprio bounds must be finite with q99 >= q01 on the gripper's x/y, got {lo.tolist()}, "
                              f"{hi.tolist()}")
         self.proprio_xy_bounds.copy_(torch.stack([lo, hi]).to(self.proprio_xy_bounds.device))
 

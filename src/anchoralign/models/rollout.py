@@ -32,6 +32,8 @@ class VLARolloutPolicy:
                                   "[dx, dy, dz, droll, dpitch, dyaw, gripper]")
         self.policy = policy.to(device).eval()
         self.norm_stats = norm_stats
+        # the proprio this rollout normalises is read back with the same stats (policy.locator.relative)
+        policy.set_proprio_bounds(norm_stats.proprio_q01, norm_stats.proprio_q99)
         self.meta = dict(meta or {})
         self.device = device
         self.name = name

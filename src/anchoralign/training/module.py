@@ -143,6 +143,8 @@ class AnchorAlignModule(pl.LightningModule):
         self.objective = objective
         self.optim_cfg = optim
         self.norm_stats = norm_stats
+        if norm_stats is not None:  # a relative answer reading un-normalises with them (else setup() sets them)
+            policy.set_proprio_bounds(norm_stats.proprio_q01, norm_stats.proprio_q99)
         self.run_config = config or {}
         self.meta = dict(meta or {})  # what a rollout needs to rebuild the inputs: cameras, image size, crop
         # [episodes, 5] the locator's answer on each train/val episode's first frame, which a policy
