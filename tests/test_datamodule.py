@@ -178,6 +178,11 @@ def test_prepare_data_collects_when_absent(tmp_path, monkeypatch):
         _dm(tmp_path / "tt", collect={"seed": 3, "aim_noise": 0.02}).prepare_data()
     with pytest.raises(ValueError, match=r"seed=3 \(data.collect.seed=4\).*delete that folder"):
         _dm(tmp_path / "tt", collect={"seed": 4}).prepare_data()
+    # and one with fewer (or more) demos than data.collect.n_episodes asks for (a folder of an older default)
+    (tmp_path / "tt" / SUMMARY_FILE).write_text(json.dumps({"kind": "demos", "seed": 3, "episodes_kept": 2}))
+    _dm(tmp_path / "tt", collect={"n_episodes": 2, "seed": 3}).prepare_data()
+    with pytest.raises(ValueError, match=r"collected with n_episodes=2 \(data.collect.n_episodes=200\)"):
+        _dm(tmp_path / "tt", collect={"n_episodes": 200, "seed": 3}).prepare_data()
     assert len(calls) == 1
 
 

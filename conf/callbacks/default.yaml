@@ -29,7 +29,8 @@ vqa_retention:                  # held-out VQA accuracy of the backbone during f
 head_warmup:                    # LP-FT: the new action head first trains on cached backbone features (training/head_warmup.py)
   _target_: anchoralign.training.head_warmup.HeadWarmup
   # 2,500 cached steps at batch 64: val L_action 0.097 where 600 uncached LoRA steps reached 0.17
-  # (docs/design.md §6.8); ~4 steps/s on one core after a ~4.5 min cache of the 7,636 train frames
+  # (docs/design.md §6.8); ~3 steps/s on one core after a cache of the train frames (15,190 of the 200 demos:
+  # 1,198 s beside two other jobs)
   steps: 2500                   # 0: off
   batch_size: 64
   lr: 1.0e-3

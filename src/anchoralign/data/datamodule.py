@@ -175,6 +175,9 @@ class AnchorAlignDataModule(pl.LightningDataModule):
         diff = {k: (summary.get(k, d), self.collect_kwargs[k]) for k, d in self.RECIPE_KEYS.items()
                 if self.collect_kwargs.get(k) is not None and summary.get(k, d) is not None
                 and float(summary.get(k, d)) != float(self.collect_kwargs[k])}
+        kept, want = summary.get("episodes_kept"), self.collect_kwargs.get("n_episodes")
+        if kept is not None and want is not None and int(kept) != int(want):  # e.g. a folder from an older default
+            diff["n_episodes"] = (kept, want)
         if diff:
             said = ", ".join(f"{k}={have} (data.collect.{k}={want})" for k, (have, want) in diff.items())
             raise ValueError(f"the demos at {self.root} were collected with {said}: delete that folder to have "

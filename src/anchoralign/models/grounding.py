@@ -85,8 +85,9 @@ class LocatorConfig:
     refine_height: tuple[float, float] = (0.07, 0.14)
     # the head also reads the answer relative to the gripper: the target's and the plate's x/y minus the
     # gripper's (RELATIVE_FEATURES), the gripper's from the normalised proprio through the run's proprio
-    # bounds (VLAPolicy.set_proprio_bounds). In rollouts of the absolute-only head the gripper closed
-    # 2.6 cm (median) from the head's own answer; the head had to learn the subtraction from 100 demos.
+    # bounds (VLAPolicy.set_proprio_bounds). In rollouts of the absolute-only head, episodes that touched
+    # the target but did not lift it closed the gripper 2.7 cm (median) from the head's own answer, itself
+    # ~1 cm from the target: the head had to learn the subtraction from 90 training episodes.
     relative: bool = False
 
     @property
