@@ -36,7 +36,8 @@ collect:                   # used only when root holds no dataset (one collected
                            # image_size or aim_noise is refused, with what to do)
   # BC with the true object positions reaches 76 % on `tabletop` from 50 demos, 90 % from 100
   # (python -m experiments.privileged_bc): 50 would cap any policy below the 80 % target. The default
-  # recipe from 200: 84/100 at benchmark seed 1 where 100 gave 70/100 (experiments/README.md, "grasp_trace")
+  # recipe from 200: 84/100 at benchmark seed 1 where 100 gave 70/100 (chosen there), 70/100 at seed 2
+  # where 100 gave 60/100 (experiments/README.md, "grasp_trace")
   n_episodes: 200
   seed: 0
   image_size: 128          # = the tiny VLM's input size
