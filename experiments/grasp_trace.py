@@ -24,29 +24,44 @@ import numpy as np
 STAGES = ("success", "lifted", "touched", "reached", "none")
 
 
-def trace_episode(env, policy, spec, replan_every: int) -> dict:
-    """One rollout of `policy` (a VLARolloutPolicy with a locator) in a tabletop benchmark env."""
-    from anchoralign.models.grounding import GROUNDING_SCALE
+class _Recorder:
+    """`policy` as the evaluation runner drives it, noting at each query the gripper, the target and the
+    answer the head acts on (the first answer, or the wrist refinement's)."""
 
-    obs = env.reset_episode(spec)
-    policy.reset()
-    base, scene = env.base_env, env.scene
-    log, queue, steps, success = [], [], 0, False
-    while steps < env.max_steps:
-        if not queue:
-            chunk = np.asarray(policy.act_chunk(obs))
-            queue = list(chunk[:replan_every])
-            answer = policy.episode_answer if policy.episode_answer is not None else policy.episode_grounding
-            log.append({"t": steps, "eef": np.round(base.eef_pos, 4).tolist(),
-                        "target": np.round(base.object_pos(scene.target), 4).tolist(),
-                        "answer": np.round(answer[0].cpu().numpy() / GROUNDING_SCALE, 4).tolist(),
-                        "grip": float(chunk[0, -1])})
-        obs, success, done = env.step(queue.pop(0))
-        steps += 1
-        if success or done:
-            break
-    return {"episode": spec.episode, "seed": spec.seed, "instruction": obs.instruction, "success": bool(success),
-            "steps": steps, "progress": dict(env.progress), "log": log}
+    def __init__(self, policy, env, replan_every: int):
+        self.policy, self.env, self.replan_every = policy, env, int(replan_every)
+        self.log: list[dict] = []
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.log = []
+
+    def act_chunk(self, obs) -> np.ndarray:
+        from anchoralign.models.grounding import GROUNDING_SCALE
+
+        chunk = np.asarray(self.policy.act_chunk(obs))
+        p = self.policy
+        answer = p.episode_answer if p.episode_answer is not None else p.episode_grounding
+        base, scene = self.env.base_env, self.env.scene
+        self.log.append({"t": len(self.log) * min(self.replan_every, len(chunk)),
+                         "eef": np.round(base.eef_pos, 4).tolist(),
+                         "target": np.round(base.object_pos(scene.target), 4).tolist(),
+                         "answer": np.round(answer[0].cpu().numpy() / GROUNDING_SCALE, 4).tolist(),
+                         "grip": float(chunk[0, -1])})
+        return chunk
+
+
+def trace_episode(env, policy, spec, replan_every: int) -> dict:
+    """One rollout of `policy` (a VLARolloutPolicy with a locator) in a tabletop benchmark env, through the
+    evaluation runner's own episode loop (evaluation.runner.run_episode)."""
+    from anchoralign.evaluation.runner import RolloutConfig, run_episode
+
+    recorder = _Recorder(policy, env, replan_every)
+    rec = run_episode(env, recorder, spec, RolloutConfig(replan_every=replan_every, measure_alignment=False)).record
+    if rec.error:
+        raise RuntimeError(f"episode {spec.episode} failed: {rec.error}")
+    return {"episode": spec.episode, "seed": spec.seed, "instruction": rec.instruction, "success": rec.success,
+            "steps": rec.steps, "progress": dict(rec.progress), "log": recorder.log}
 
 
 def stage(rec: dict) -> str:

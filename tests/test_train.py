@@ -37,7 +37,8 @@ def small(dataset, out, extra=()):
             "data.val_num_workers=0", "backbone.pretrained=false", "trainer.max_steps=3", "trainer.log_every_n_steps=1",
             "policy.num_action_queries=8", "eval_at_end=false", f"paths.output_dir={out}", f"paths.root_dir={REPO}",
             "callbacks.model_checkpoint.every_n_train_steps=2", "num_threads=1", "callbacks.vqa_retention=null",
-            "callbacks.head_warmup.steps=0", *extra]  # the warm-up has its own test (test_head_warmup.py)
+            "callbacks.head_warmup.steps=0", f"callbacks.head_warmup.store={out}/warm_starts",
+            *extra]  # the warm-up has its own tests (test_head_warmup.py, test_warm_start.py)
 
 
 def composed(overrides):

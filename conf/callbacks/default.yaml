@@ -51,3 +51,5 @@ head_warmup:                    # LP-FT: the new action head first trains on cac
   hover_steps: 6000
   hover_radius: 0.08
   hover_yaw_range: 1.0
+  store: ${oc.select:paths.data_dir,data}/warm_starts  # finished warm-ups by what they read (training/warm_start.py):
+                                # a grid seed's arms and re-runs load one instead of recomputing it; null: off

@@ -32,8 +32,10 @@ class VLARolloutPolicy:
                                   "[dx, dy, dz, droll, dpitch, dyaw, gripper]")
         self.policy = policy.to(device).eval()
         self.norm_stats = norm_stats
-        # the proprio this rollout normalises is read back with the same stats (policy.locator.relative)
-        policy.set_proprio_bounds(norm_stats.proprio_q01, norm_stats.proprio_q99)
+        # the proprio this rollout normalises is read back with the same stats (policy.locator.relative);
+        # a policy of another kind (experiments' baselines: predict_actions only) has no such reading
+        if callable(getattr(policy, "set_proprio_bounds", None)):
+            policy.set_proprio_bounds(norm_stats.proprio_q01, norm_stats.proprio_q99)
         self.meta = dict(meta or {})
         self.device = device
         self.name = name
@@ -104,6 +106,8 @@ class VLARolloutPolicy:
 
     @torch.no_grad()
     def act_chunk(self, obs) -> np.ndarray:
+        if not hasattr(self.policy, "encode"):  # a baseline without a VLM (experiments/): inputs -> chunk
+            return self._env_actions(self.policy.predict_actions(*self._inputs(obs))[0])
         _, ctx, _ = self._encode(obs)
         return self._env_actions(self.policy.action_head.predict(ctx)[0])
 

@@ -34,7 +34,9 @@ METRICS_FILE = "metrics.json"
 _NEVER = ("paths", "ckpt_path", "auto_resume", "skip_if_done", "num_threads", "logger", "lora_for_finetune")
 # Keys that change only what is measured after training, not the weights.
 _AFTER_TRAINING = ("eval_at_end", "eval", "after_train", "tags", "callbacks")
-_NESTED_NEVER = (("eval", "workers"), ("eval", "progress"), ("data", "num_workers"), ("data", "val_num_workers"))
+_NESTED_NEVER = (("eval", "workers"), ("eval", "progress"), ("data", "num_workers"), ("data", "val_num_workers"),
+                 # where finished warm-ups are kept (training/warm_start.py): an entry is the same computation
+                 ("callbacks", "head_warmup", "store"))
 # Nested keys that move a whole key's verdict: `data.benchmark` names only where the run is
 # evaluated; the head warm-up (a callback) trains the head before the first step.
 _NESTED_AFTER_TRAINING = (("data", "benchmark"),)
@@ -51,14 +53,21 @@ def _digest(d: Mapping[str, Any]) -> str:
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def _drop(d: dict[str, Any], path: tuple[str, ...]) -> None:
+    """Remove d[path[0]][path[1]]...; nothing when a level is missing."""
+    for k in path[:-1]:
+        d = d.get(k) if isinstance(d, dict) else None
+    if isinstance(d, dict):
+        d.pop(path[-1], None)
+
+
 def config_digests(cfg: DictConfig | Mapping[str, Any]) -> dict[str, str]:
     """``{"train": ..., "full": ...}``: 16-hex-digit digests of the resolved config (module doc)."""
     d = _container(cfg)
     for k in _NEVER:
         d.pop(k, None)
-    for outer, inner in _NESTED_NEVER:
-        if isinstance(d.get(outer), dict):
-            d[outer] = {k: v for k, v in d[outer].items() if k != inner}
+    for path in _NESTED_NEVER:
+        _drop(d, path)
     full = _digest(d)
     train = {k: v for k, v in d.items() if k not in _AFTER_TRAINING}
     for outer, inner in _NESTED_AFTER_TRAINING:

@@ -28,15 +28,21 @@ OffsetLocator then learns the target's offset from the gripper on `hover_scenes`
 gripper placed above the target (`hover_steps`). Their answers on the demo frames are then cached too
 (each frame's, as a rollout reaches it: models.grounding.episode_answers), so the action head warms
 up reading them as it will read them in rollouts.
+
+With `store` (a folder), a finished warm-up is kept there under a digest of everything it read, and a
+later run that would compute the same one loads it (training/warm_start.py): the arms of a grid seed
+share one warm-up.
 """
 
 from __future__ import annotations
 
 import logging
+import random
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import DataLoader
@@ -70,6 +76,9 @@ class HeadWarmupConfig:
     hover_steps: int = 6000
     hover_radius: float = 0.08
     hover_yaw_range: float = 1.0
+    # a folder of finished warm-ups (training/warm_start.py): a run whose warm-up inputs match an entry
+    # loads it instead of recomputing it; null: always compute, keep nothing
+    store: str | None = None
 
     def __post_init__(self):
         if int(self.steps) < 0 or int(self.batch_size) < 1 or int(self.cache_batch_size) < 1:
@@ -424,15 +433,50 @@ class HeadWarmup(pl.Callback):
         if dm is None or getattr(dm, "train_set", None) is None:
             raise ValueError("head_warmup needs the run's DataModule (set up before fit)")
         policy = pl_module.policy
-        t0 = time.perf_counter()
-        train, val = cache_datamodule(policy, dm, self.cfg, progress=trainer.is_global_zero)
-        t_cache = time.perf_counter() - t0
         logger = trainer.logger
 
         def log_fn(metrics, step):
             if logger is not None:
                 logger.log_metrics(metrics, step=step)
 
+        store, key = None, None
+        if self.cfg.store:
+            from anchoralign.training.warm_start import WarmStartStore, warm_start_key
+
+            store = WarmStartStore(self.cfg.store)
+            t0 = time.perf_counter()
+            key = warm_start_key(policy, dm, {k: v for k, v in asdict(self.cfg).items() if k != "store"},
+                                 getattr(pl_module, "run_config", None))
+            hit = store.load(key["key"], policy)
+            if hit is not None:
+                if hit.episode_grounding is not None and hasattr(pl_module, "set_episode_grounding"):
+                    pl_module.set_episode_grounding(hit.episode_grounding)
+                self.result = {**hit.result, "store_entry": str(hit.path), "store_load_s": round(time.perf_counter() - t0, 1)}
+                log_fn({"warmup/val_loss_action": self.result.get("val_loss_action_after", float("nan"))},
+                       int(self.cfg.steps))
+                log.info("head warm-up: loaded from the warm-start store, %s (key and load %.1f s; when it was made: "
+                         "val L_action %.4f, held-out target %.2f cm). head_warmup.store=null recomputes it",
+                         hit.path, self.result["store_load_s"], self.result.get("val_loss_action_after", float("nan")),
+                         self.result.get("locator_heldout_target_xy_cm", float("nan")))
+                pl_module.train()
+                return
+        # The global generators come out as they went in, so finetuning draws the same batches, dropout and
+        # augmentation whether the warm-up ran or came from the store (and with or without a warm-up).
+        py_state, np_state = random.getstate(), np.random.get_state()
+        with torch.random.fork_rng():
+            self._warm_up(trainer, pl_module, dm, policy, log_fn)
+        random.setstate(py_state)
+        np.random.set_state(np_state)
+        if store is not None and trainer.is_global_zero:
+            path = store.save(key, policy, self.result, getattr(pl_module, "episode_grounding", None))
+            self.result["store_entry"] = str(path)
+            log.info("head warm-up: kept in the warm-start store, %s", path)
+        pl_module.train()
+
+    def _warm_up(self, trainer, pl_module, dm, policy, log_fn) -> None:
+        t0 = time.perf_counter()
+        train, val = cache_datamodule(policy, dm, self.cfg, progress=trainer.is_global_zero)
+        t_cache = time.perf_counter() - t0
         if getattr(policy, "locator", None) is not None:
             self.result.update(self._warm_locator(policy, dm, log_fn, trainer.is_global_zero))
             answer_frames(policy, pl_module, train, val, dm.source)
@@ -448,7 +492,11 @@ class HeadWarmup(pl.Callback):
         log.info("head warm-up: %d cached frames in %.0f s, %d steps in %.0f s; train L_action %.4f, val %.4f -> %.4f",
                  len(train), t_cache, self.cfg.steps, self.result["train_s"], self.result["loss_action_final"],
                  before_val, self.result["val_loss_action_after"])
-        pl_module.train()
+
+    def metrics(self) -> dict:
+        """For metrics.json (train_policy collects callbacks' `metrics()`): where the warm-up's time went, its
+        held-out errors, and the store entry it came from or went to."""
+        return {"head_warmup": dict(self.result)} if self.result else {}
 
     def _warm_locator(self, policy, dm, log_fn, progress: bool) -> dict[str, float]:
         """Render, cache and fit the locator's scenes (module docstring); its held-out errors, logged."""

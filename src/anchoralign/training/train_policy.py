@@ -209,6 +209,23 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     other = metrics["time_s"]["total"] - sum(v for k, v in metrics["time_s"].items() if k != "total")
     log.info("time: " + ", ".join(f"{k} {v:.0f} s" for k, v in metrics["time_s"].items() if k != "total")
              + f", other {other:.0f} s (model build, export), total {metrics['time_s']['total']:.0f} s")
+    warm = warmup_time_line(metrics.get("head_warmup") or {}, metrics["time_s"]["train"])
+    if warm:
+        log.info("time in train: %s", warm)
     if "eval" in metrics:
         log.info("evaluation: %s", json.dumps(metrics["eval"], default=str))
     return metrics
+
+
+def warmup_time_line(warm: dict[str, Any], train_s: float) -> str:
+    """Where the train stage's seconds went, from the head warm-up's record (HeadWarmup.metrics); '' without one."""
+    if "store_load_s" in warm:
+        return f"warm-up loaded from the store in {warm['store_load_s']:.0f} s, finetuning {train_s - warm['store_load_s']:.0f} s"
+    parts = [("locator scenes", "locator_cache_s"), ("locator fit", "locator_train_s"), ("hover scenes", "hover_cache_s"),
+             ("hover fit", "hover_train_s"), ("demo-frame cache", "cache_s"), ("head steps", "train_s")]
+    done = [(name, float(warm[k])) for name, k in parts if k in warm]
+    if not done:
+        return ""
+    total = sum(v for _, v in done)
+    return (f"warm-up {total:.0f} s (" + ", ".join(f"{name} {v:.0f} s" for name, v in done)
+            + f"), finetuning and the rest {train_s - total:.0f} s")

@@ -1,0 +1,154 @@
+"""The warm-start store: a finished warm-up is reused exactly when the warm-up would read the same things."""
+
+import json
+
+import pytest
+import torch
+from hydra.utils import instantiate
+from safetensors.torch import load_file
+
+from anchoralign.models.policy import build_policy
+from anchoralign.training.completion import config_digests
+from anchoralign.training.warm_start import (EPISODE_GROUNDING, STATE_FILE, WarmStartStore, warm_start_key,
+                                             warmed_modules)
+
+from test_train import composed, dataset, small  # noqa: F401  (dataset: the synthetic LeRobot fixture)
+
+WARMUP = ["callbacks.head_warmup.steps=20", "callbacks.head_warmup.batch_size=8", "callbacks.head_warmup.cache_batch_size=4",
+          "callbacks.head_warmup.locator_scenes=6", "callbacks.head_warmup.locator_steps=20",
+          "callbacks.head_warmup.locator_batch_size=4", "callbacks.head_warmup.hover_scenes=6",
+          "callbacks.head_warmup.hover_steps=20"]
+
+
+def built(cfg, shift=0.0):
+    """The run's policy and DataModule; `shift` moves every warmed weight (another initialisation)."""
+    dm = instantiate(cfg.data)
+    dm.setup("fit")
+    policy = build_policy(cfg)
+    with torch.no_grad():
+        for m in warmed_modules(policy).values():
+            for p in m.parameters():
+                p.add_(shift)
+    policy.set_proprio_bounds(dm.norm_stats.proprio_q01, dm.norm_stats.proprio_q99)
+    return policy, dm
+
+
+def key_of(cfg, policy, dm, warmup=None):
+    from omegaconf import OmegaConf
+
+    run = OmegaConf.to_container(cfg, resolve=True)
+    return warm_start_key(policy, dm, warmup or {"steps": 20}, run)["key"]
+
+
+def test_the_key_follows_what_the_warmup_reads_and_nothing_else(dataset, tmp_path):
+    cfg = composed(small(dataset, tmp_path))
+    policy, dm = built(cfg)
+    k = key_of(cfg, policy, dm)
+    assert k == key_of(cfg, policy, dm) and len(k) == 24
+    # the warm-up's own settings
+    assert key_of(cfg, policy, dm, {"steps": 21}) != k
+    # the initial weights of a module it trains, and the backbone it reads
+    with torch.no_grad():
+        policy.action_head.parameters().__next__().add_(1e-3)
+    assert key_of(cfg, policy, dm) != k
+    policy, dm = built(cfg)
+    with torch.no_grad():
+        next(policy.backbone.parameters()).add_(1e-3)
+    assert key_of(cfg, policy, dm) != k
+    # not what it never reads: the alignment head, the finetuning objective
+    policy, dm = built(cfg)
+    with torch.no_grad():
+        next(policy.align_head.parameters()).add_(1.0)
+    assert key_of(cfg, policy, dm) == k
+    bc = composed(small(dataset, tmp_path, ["+experiment=bc_baseline"]))
+    assert key_of(bc, *built(bc)) == k  # the LoRA arms of a seed share one warm-up
+    # a policy flag that changes the forward pass without a weight
+    flag = composed(small(dataset, tmp_path, ["policy.use_proprio=false"]))
+    assert key_of(flag, *built(flag)) != k
+    # the data: the split (another seed)
+    split = composed(small(dataset, tmp_path, ["data.seed=5"]))
+    assert key_of(split, *built(split)) != k
+    # the frozen arm builds no LoRA: its own entry
+    frozen = composed(small(dataset, tmp_path, ["+experiment=frozen_backbone"]))
+    assert key_of(frozen, *built(frozen)) != k
+
+
+def test_an_entry_round_trips_and_a_damaged_one_is_recomputed(dataset, tmp_path, caplog):
+    cfg = composed(small(dataset, tmp_path))
+    a, dm = built(cfg)
+    b, _ = built(cfg, shift=0.5)  # another initialisation
+    store = WarmStartStore(tmp_path / "store")
+    parts = warm_start_key(a, dm, {"steps": 1}, None)
+    table = torch.randn(3, 14, 5)
+    path = store.save(parts, a, {"val_loss_action_after": 0.25}, table)
+    assert path.name == parts["key"] and not list(store.root.glob(".*.tmp"))
+    assert store.load("nope", b) is None
+    hit = store.load(parts["key"], b)
+    assert hit is not None and hit.result == {"val_loss_action_after": 0.25}
+    torch.testing.assert_close(hit.episode_grounding, table)
+    assert any(not torch.equal(x, y) for x, y in zip(a.action_head.state_dict().values(),
+                                                      built(cfg, shift=0.5)[0].action_head.state_dict().values()))
+    for name, module in warmed_modules(a).items():
+        for (n, x), (_, y) in zip(module.state_dict().items(), warmed_modules(b)[name].state_dict().items()):
+            assert torch.equal(x, y), (name, n)
+    # the backbone is not in an entry (it is in the key)
+    assert not any(k.startswith("backbone.") for k in load_file(str(path / STATE_FILE)))
+    assert EPISODE_GROUNDING in load_file(str(path / STATE_FILE))
+    (path / STATE_FILE).write_bytes(b"not a safetensors file")
+    c, _ = built(cfg, shift=1.0)
+    before = {n: t.clone() for n, t in c.action_head.state_dict().items()}
+    assert store.load(parts["key"], c) is None
+    assert "cannot be used" in caplog.text
+    assert all(torch.equal(t, before[n]) for n, t in c.action_head.state_dict().items())
+
+
+def test_the_store_folder_is_not_part_of_a_runs_digest(dataset, tmp_path):
+    a = config_digests(composed(small(dataset, tmp_path, ["callbacks.head_warmup.store=/x"])))
+    b = config_digests(composed(small(dataset, tmp_path, ["callbacks.head_warmup.store=/y"])))
+    c = config_digests(composed(small(dataset, tmp_path, ["callbacks.head_warmup.lr=0.5"])))
+    assert a == b and a["train"] != c["train"]
+
+
+def test_train_py_reuses_a_warmup_and_finetunes_to_the_same_weights(dataset, tmp_path):
+    """Run 1 warms up and keeps it; run 2 (another run dir, the bc arm) loads it: no warm-up steps are
+    logged, and with the same objective the finetuned weights equal run 1's."""
+    from safetensors.torch import load_file as load
+
+    from anchoralign.training.run import main as run_main
+
+    store = tmp_path / "store"
+    common = [*WARMUP, f"callbacks.head_warmup.store={store}"]
+    m1 = run_main(composed(small(dataset, tmp_path / "a", common)))
+    entry = m1["head_warmup"]["store_entry"]
+    assert "store_load_s" not in m1["head_warmup"] and m1["head_warmup"]["frames"] > 0
+    assert len(list(store.iterdir())) == 1
+    m2 = run_main(composed(small(dataset, tmp_path / "b", common)))
+    assert m2["head_warmup"]["store_entry"] == entry and "store_load_s" in m2["head_warmup"]
+    assert m2["head_warmup"]["val_loss_action_after"] == m1["head_warmup"]["val_loss_action_after"]
+    w1, w2 = load(str(tmp_path / "a" / "export" / "model.safetensors")), load(str(tmp_path / "b" / "export" / "model.safetensors"))
+    assert w1.keys() == w2.keys()
+    for k in w1:
+        torch.testing.assert_close(w1[k], w2[k], atol=1e-6, rtol=0, msg=k)
+    ck = torch.load(tmp_path / "b" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    torch.testing.assert_close(ck["anchoralign"]["episode_grounding"],
+                               torch.load(tmp_path / "a" / "checkpoints" / "last.ckpt", map_location="cpu",
+                                          weights_only=True)["anchoralign"]["episode_grounding"],
+                               equal_nan=True)  # NaN: frames past a shorter episode's end
+    m3 = run_main(composed(small(dataset, tmp_path / "c", [*common, "+experiment=bc_baseline"])))
+    assert m3["head_warmup"]["store_entry"] == entry  # another arm of the seed: the same warm-up
+    m4 = run_main(composed(small(dataset, tmp_path / "d", [*common, "callbacks.head_warmup.steps=25"])))
+    assert m4["head_warmup"]["store_entry"] != entry and len(list(store.iterdir())) == 2
+    meta = json.loads((store / m4["head_warmup"]["store_entry"].split("/")[-1] / "entry.json").read_text())
+    assert meta["result"]["frames"] == m4["head_warmup"]["frames"] and set(meta["key"]) >= {"data", "policy_state", "package"}
+    with pytest.raises(KeyError):
+        m4["head_warmup"]["store_load_s"]
+
+
+def test_the_time_line_splits_the_train_stage():
+    from anchoralign.training.train_policy import warmup_time_line
+
+    line = warmup_time_line({"locator_cache_s": 10, "locator_train_s": 5, "cache_s": 20, "train_s": 15, "frames": 9}, 100)
+    assert line == ("warm-up 50 s (locator scenes 10 s, locator fit 5 s, demo-frame cache 20 s, head steps 15 s), "
+                    "finetuning and the rest 50 s")
+    assert warmup_time_line({"store_load_s": 2.0, "cache_s": 20}, 30) == "warm-up loaded from the store in 2 s, finetuning 28 s"
+    assert warmup_time_line({}, 5) == ""
