@@ -88,7 +88,9 @@ def package_digest() -> str:
 
 
 def policy_digest(policy) -> str:
-    """sha256 over the tensors the warm-up reads or trains (module doc), by name."""
+    """sha256 over the tensors the warm-up reads or trains (module doc), by name. The backbone's bytes are
+    hashed whole (key and load took 0.1 s with the tiny VLM here); sha256 runs at roughly 0.5-1 GB/s a core, so a few
+    seconds for Qwen2.5-0.5B, against a warm-up of many minutes."""
     h = hashlib.sha256()
     read = ("backbone.", "action_queries", "proprio_xy_bounds", *(f"{n}." for n in warmed_modules(policy)))
     for name, t in sorted(policy.state_dict().items()):
