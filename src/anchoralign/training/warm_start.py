@@ -42,6 +42,7 @@ import os
 import shutil
 import time
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -77,7 +78,7 @@ ABOVE_TRAINING = ("evaluation", "analysis", "serving", "benchmarks", "testing")
 
 def package_digest() -> str:
     """sha256 over the .py files (relative path + bytes) of the package's floors up to training."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(str(resources.files("anchoralign")))  # the installed package (a wheel's too), not the repository
     h = hashlib.sha256()
     for p in sorted(root.rglob("*.py")):
         if p.relative_to(root).parts[0] in ABOVE_TRAINING:
