@@ -24,7 +24,7 @@ defaults:
   # Experiments are an opt-in overlay appended at the end by `+experiment=NAME` (docs/design.md §2).
   # An `experiment: null` entry here would make Hydra refuse `+experiment=NAME` ("Multiple values").
 
-task: policy              # policy | pretrain_vlm (+experiment=pretrain_vlm)
+task: policy              # policy | pretrain_vlm (+experiment=pretrain_vlm) | cnn_policy (+experiment=cnn_baseline)
 seed: 0
 ckpt_path: null           # a .ckpt to resume from, or `last`
 auto_resume: true         # resume <run dir>/checkpoints/last.ckpt when it exists (requeued jobs)

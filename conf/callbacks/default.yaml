@@ -46,10 +46,13 @@ head_warmup:                    # LP-FT: the new action head first trains on cac
   locator_lr: 1.0e-3
   locator_robot_noise: [0.02, 0.15]   # joint noise range (rad): wider than the episodes' 0.02, for the wrist view
   # the wrist refinement's scenes (policy.locator.refine_camera only): the gripper placed by inverse
-  # kinematics above the target, within hover_radius (m), its heading turned up to hover_yaw_range (rad)
-  hover_scenes: 3000
+  # kinematics above the target, within hover_radius (m), its heading turned up to hover_yaw_range (rad).
+  # 6,000 scenes on a 6 cm disc: held-out offset 0.96 cm, and 82/100, 83/100, 85/100 at benchmark seeds
+  # 1, 2, 3 where 3,000 on 8 cm (1.49 cm) gave 84, 70, 78/100; chosen at seed 3 (experiments/README.md,
+  # "hover scenes")
+  hover_scenes: 6000
   hover_steps: 6000
-  hover_radius: 0.08
+  hover_radius: 0.06
   hover_yaw_range: 1.0
   store: ${oc.select:paths.data_dir,data}/warm_starts  # finished warm-ups by what they read (training/warm_start.py):
                                 # a grid seed's arms and re-runs load one instead of recomputing it; null: off

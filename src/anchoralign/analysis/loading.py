@@ -82,6 +82,9 @@ def load_model(name: str, path: str, device: str = "cpu") -> LoadedModel:
     from anchoralign.models.rollout import VLARolloutPolicy
 
     lp = load_policy(path, device=device)
+    if not hasattr(lp.policy, "backbone"):
+        raise ValueError(f"{path} holds a policy without a VLM ({type(lp.policy).__name__}, +experiment=cnn_baseline): "
+                         "the analyses read a VLM's states and answers; roll it out with eval.py instead")
     ro = VLARolloutPolicy(lp.policy, lp.norm_stats, lp.meta, device=device, name=str(path))
     cfg = OmegaConf.create(lp.run_config) if lp.run_config else None
     factory = _backbone_factory(cfg, device) if cfg is not None and cfg.get("backbone") is not None else None

@@ -61,7 +61,11 @@ def load_backbone_for_vqa(ckpt: str | Path | None):
         raise ValueError(f"ckpt={p} is not a backbone folder (config.json + model.safetensors + tokenizer/) nor a "
                          "policy (an export/ folder or a Lightning .ckpt of a train.py run)")
     # A finetuned policy through the one policy loader: its VLM as finetuned (LoRA adapters on).
-    return load_policy(p).policy.backbone.eval(), str(p)
+    policy = load_policy(p).policy
+    if not hasattr(policy, "backbone"):
+        raise ValueError(f"ckpt={p} is a policy without a VLM ({type(policy).__name__}, +experiment=cnn_baseline): "
+                         "it answers no questions; benchmark=vqa scores a VLM or a VLA policy")
+    return policy.backbone.eval(), str(p)
 
 
 def evaluate_backbone(backbone, corpus: Any, out_dir: str | Path, split: str = "heldout", checkpoint: str = "",

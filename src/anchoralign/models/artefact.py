@@ -14,6 +14,9 @@ loader that eval, analysis, the VQA benchmark on a policy and the policy server 
       config.yaml        the resolved run config, for people and analyses (its dataset); never executed
       <component>/       optional extras (see "Components" below)
 
+The no-VLM baseline (models/cnn_policy.py) is saved in the same layout without backbone/: its
+policy.json is {"format": CNN_FORMAT, "cnn_policy": its CNNPolicyConfig}.
+
 `load_policy(path)` reads such a folder on a machine that has never seen the pretrained weights:
 the backbone is rebuilt from `policy.json` + `backbone/` and filled from the safetensors. It also
 reads a Lightning `.ckpt` (torch.load with weights_only=True) and an export of the previous layout
@@ -57,10 +60,14 @@ import torch
 from anchoralign.data.normalize import NormStats
 from anchoralign.data.schema import ACTION_DIM, CAMERAS, PROPRIO_DIM
 from anchoralign.models.backbones.portable import BackboneSpec, build_backbone, describe_backbone, save_backbone_assets
+from anchoralign.models.cnn_policy import CNNPolicyConfig, FiLMCNNPolicy
 from anchoralign.models.heads import HEADS
 from anchoralign.models.policy import VLAPolicy
 
 FORMAT = "anchoralign.policy/1"
+# The no-VLM baseline (models/cnn_policy.py): policy.json holds {"format": CNN_FORMAT, "cnn_policy": its
+# CNNPolicyConfig as a dict}; the other files are the VLA export's, without backbone/.
+CNN_FORMAT = "anchoralign.cnn_policy/1"
 WEIGHTS_FILE = "model.safetensors"
 POLICY_FILE = "policy.json"
 PROCESSOR_FILE = "processor.json"
@@ -201,7 +208,7 @@ class ProcessorSpec:
 
 @dataclass
 class LoadedPolicy:
-    policy: VLAPolicy
+    policy: VLAPolicy | FiLMCNNPolicy
     norm_stats: NormStats
     processor: ProcessorSpec
     source: str  # the path it came from
@@ -219,8 +226,12 @@ class LoadedPolicy:
 
 # ----------------------------------------------------------------------------- saving
 
-def _processor_from_meta(policy: VLAPolicy, meta: Mapping[str, Any]) -> ProcessorSpec:
-    n = int(policy.backbone.num_cameras)
+def _processor_from_meta(policy: VLAPolicy | FiLMCNNPolicy, meta: Mapping[str, Any]) -> ProcessorSpec:
+    if isinstance(policy, FiLMCNNPolicy):
+        n, proprio_dim, action_dim = policy.num_cameras, int(policy.config.proprio_dim), policy.action_dim
+    else:
+        n, proprio_dim = int(policy.backbone.num_cameras), int(policy.proprio_projector[0].in_features)
+        action_dim = int(policy.action_head.action_dim)
     cams = list(meta.get("cameras") or CAMERAS[:n])
     if len(cams) != n:
         raise ValueError(f"meta names cameras {cams} but the backbone takes {n}")
@@ -228,21 +239,25 @@ def _processor_from_meta(policy: VLAPolicy, meta: Mapping[str, Any]) -> Processo
     crop = meta.get("crop_area")
     return ProcessorSpec(cameras=cams, image_size=None if size is None else int(size),
                          crop_area=float(crop) if crop and float(crop) < 1 else None,
-                         proprio_dim=int(policy.proprio_projector[0].in_features),
-                         action_dim=int(policy.action_head.action_dim), chunk_size=int(policy.chunk_size),
+                         proprio_dim=proprio_dim, action_dim=action_dim, chunk_size=int(policy.chunk_size),
                          label_space=str(meta.get("label_space", "raw")))
 
 
-def save_policy(policy: VLAPolicy, out_dir: str | Path, run_config: Mapping[str, Any], norm_stats: NormStats | None,
-                meta: Mapping[str, Any] | None = None, components: Mapping[str, Any] | None = None) -> Path:
+def save_policy(policy: VLAPolicy | FiLMCNNPolicy, out_dir: str | Path, run_config: Mapping[str, Any],
+                norm_stats: NormStats | None, meta: Mapping[str, Any] | None = None,
+                components: Mapping[str, Any] | None = None) -> Path:
     """Write the artefact. `run_config` is the resolved run config (its action_head/policy nodes
-    name the head and its arguments); `meta` the DataModule's cameras/image_size/crop_area/label_space."""
-    from omegaconf import OmegaConf
-    from safetensors.torch import save_model
-
+    name the head and its arguments); `meta` the DataModule's cameras/image_size/crop_area/label_space.
+    A `FiLMCNNPolicy` (the no-VLM baseline) is written with its own spec (CNN_FORMAT)."""
     if norm_stats is None:
         raise ValueError("cannot export a policy without normalisation stats (the DataModule computes them in setup())")
     run_config = _plain(run_config) or {}
+    if isinstance(policy, FiLMCNNPolicy):
+        if components:
+            raise ValueError(f"the CNN baseline's export takes no components (got {sorted(components)})")
+        spec = {"format": CNN_FORMAT, "cnn_policy": policy.config.to_dict()}
+        return _write_artefact(policy, Path(out_dir), spec, _processor_from_meta(policy, dict(meta or {})), norm_stats,
+                               run_config)
     if "action_head" not in run_config:
         raise ValueError("the run config has no action_head node: pass the resolved config of the run")
     head = HeadSpec.from_config_node(run_config["action_head"])
@@ -270,18 +285,27 @@ def save_policy(policy: VLAPolicy, out_dir: str | Path, run_config: Mapping[str,
     spec = PolicySpec(backbone=describe_backbone(policy.backbone), head=head, policy={**policy_args, **actual},
                       chunk_size=int(policy.chunk_size), action_dim=int(policy.action_head.action_dim),
                       components=sorted(components))
-    processor = _processor_from_meta(policy, dict(meta or {}))
-    out = Path(out_dir)
+    out = _write_artefact(policy, Path(out_dir), spec.to_dict(), _processor_from_meta(policy, dict(meta or {})),
+                          norm_stats, run_config)
+    save_backbone_assets(policy.backbone, out / BACKBONE_DIR)
+    for name, obj in components.items():
+        _method(obj, "save_pretrained", "save")(out / name)
+    return out
+
+
+def _write_artefact(policy: torch.nn.Module, out: Path, spec: dict, processor: ProcessorSpec, norm_stats: NormStats,
+                    run_config: Mapping[str, Any]) -> Path:
+    """The files every policy's export has: weights, policy.json, processor.json, norm stats, config.yaml."""
+    from omegaconf import OmegaConf
+    from safetensors.torch import save_model
+
     out.mkdir(parents=True, exist_ok=True)
     # save_model handles tied weights (Qwen's tied embeddings / LM head), save_file does not.
     save_model(policy, str(out / WEIGHTS_FILE))
-    (out / POLICY_FILE).write_text(json.dumps(spec.to_dict(), indent=2))
+    (out / POLICY_FILE).write_text(json.dumps(spec, indent=2))
     (out / PROCESSOR_FILE).write_text(json.dumps(processor.to_dict(), indent=2))
     norm_stats.save(out / NORM_STATS_FILE)
-    save_backbone_assets(policy.backbone, out / BACKBONE_DIR)
     OmegaConf.save(OmegaConf.create(run_config), out / RUN_CONFIG_FILE)
-    for name, obj in components.items():
-        _method(obj, "save_pretrained", "save")(out / name)
     return out
 
 
@@ -296,7 +320,7 @@ def _plain(x: Any) -> Any:
 _ST_DTYPES = {"F64": torch.float64, "F32": torch.float32, "BF16": torch.bfloat16, "F16": torch.float16}
 
 
-def _load_weights(policy: VLAPolicy, file: Path) -> None:
+def _load_weights(policy: torch.nn.Module, file: Path) -> None:
     """Fill `policy` from safetensors, in the file's floating dtypes (a bf16 export stays bf16)."""
     from safetensors import safe_open
     from safetensors.torch import load_model
@@ -352,10 +376,33 @@ def _load_components(names, folder: Path) -> dict[str, Any]:
     return out
 
 
-def _load_export(p: Path) -> LoadedPolicy:
+def _cnn_from_dict(d: Any, source: str) -> FiLMCNNPolicy:
+    if not isinstance(d, Mapping):
+        raise PolicyLoadError(f"{source}: the CNN policy's config must be a JSON object")
+    try:
+        return FiLMCNNPolicy(CNNPolicyConfig.from_dict(d))
+    except (TypeError, ValueError) as e:
+        raise PolicyLoadError(f"{source}: malformed CNN policy config ({e})") from e
+
+
+def _read_run_config(p: Path) -> dict | None:
     from omegaconf import OmegaConf
 
-    spec = PolicySpec.from_dict(_read_json(p / POLICY_FILE), source=str(p / POLICY_FILE))
+    if not (p / RUN_CONFIG_FILE).is_file():
+        return None
+    return OmegaConf.to_container(OmegaConf.load(p / RUN_CONFIG_FILE), resolve=False)  # plain data, never instantiated
+
+
+def _load_export(p: Path) -> LoadedPolicy:
+    raw = _read_json(p / POLICY_FILE)
+    if raw.get("format") == CNN_FORMAT:
+        policy = _cnn_from_dict(raw.get("cnn_policy"), str(p / POLICY_FILE))
+        _check_action_dim(policy.action_dim, str(p))
+        _load_weights(policy, p / WEIGHTS_FILE)
+        return LoadedPolicy(policy.eval(), NormStats.load(p / NORM_STATS_FILE),
+                            ProcessorSpec.from_dict(_read_json(p / PROCESSOR_FILE)), str(p), "export", None,
+                            _read_run_config(p))
+    spec = PolicySpec.from_dict(raw, source=str(p / POLICY_FILE))
     _check_action_dim(spec.action_dim, str(p))
     processor = ProcessorSpec.from_dict(_read_json(p / PROCESSOR_FILE))
     try:
@@ -364,11 +411,8 @@ def _load_export(p: Path) -> LoadedPolicy:
         raise PolicyLoadError(f"{p}: cannot rebuild the backbone from {POLICY_FILE} + {BACKBONE_DIR}/ ({e})") from e
     policy = VLAPolicy(backbone, spec.head.factory(), **spec.policy)
     _load_weights(policy, p / WEIGHTS_FILE)
-    run_cfg = None
-    if (p / RUN_CONFIG_FILE).is_file():  # plain data for the analyses; never instantiated here
-        run_cfg = OmegaConf.to_container(OmegaConf.load(p / RUN_CONFIG_FILE), resolve=False)
     return LoadedPolicy(policy.eval(), NormStats.load(p / NORM_STATS_FILE), processor, str(p), "export", spec,
-                        run_cfg, _load_components(spec.components, p))
+                        _read_run_config(p), _load_components(spec.components, p))
 
 
 def build_backbone_from_run_config(node: Mapping[str, Any]):
@@ -430,7 +474,10 @@ def _load_ckpt(p: Path) -> LoadedPolicy:
         raise PolicyLoadError(f"{p} carries no normalisation stats: it cannot de-normalise actions; retrain with "
                               "train.py or load its export/ folder")
     _check_action_dim(int(payload.get("action_dim", ACTION_DIM)), str(p))
-    policy = _policy_from_run_config(payload.get("config"), str(p))
+    if payload.get("cnn_policy") is not None:  # the no-VLM baseline (training/cnn_module.py)
+        policy = _cnn_from_dict(payload["cnn_policy"], str(p))
+    else:
+        policy = _policy_from_run_config(payload.get("config"), str(p))
     sd = {k[len("policy."):]: v for k, v in (ckpt.get("state_dict") or {}).items() if k.startswith("policy.")}
     missing, unexpected = policy.load_state_dict(sd, strict=False)
     if missing or unexpected:

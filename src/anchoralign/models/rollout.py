@@ -26,7 +26,9 @@ class VLARolloutPolicy:
         if norm_stats is None:
             raise PolicyLoadError("the policy has no normalisation stats: it cannot de-normalise its actions; "
                                   "load a checkpoint/export written by train.py (they carry norm_stats)")
-        dim = int(getattr(policy.action_head, "action_dim", ACTION_DIM))
+        # a VLA policy names its action dim on its head; the no-VLM baseline (models/cnn_policy.py) on itself
+        head = getattr(policy, "action_head", None)
+        dim = int(getattr(head, "action_dim", None) or getattr(policy, "action_dim", ACTION_DIM))
         if dim != ACTION_DIM:
             raise PolicyLoadError(f"the policy predicts {dim}-D actions; rollouts need {ACTION_DIM}-D "
                                   "[dx, dy, dz, droll, dpitch, dyaw, gripper]")
@@ -47,7 +49,8 @@ class VLARolloutPolicy:
         self.chunk_size = self.execute  # actions returned per query
         self.full_chunk_size = K
         self.gripper_threshold = float(gripper_threshold)
-        self.cameras = tuple(self.meta.get("cameras") or CAMERAS[: policy.backbone.num_cameras])
+        n_cams = getattr(policy, "num_cameras", None) or policy.backbone.num_cameras
+        self.cameras = tuple(self.meta.get("cameras") or CAMERAS[: int(n_cams)])
         self.image_size = self.meta.get("image_size")
         self.crop_area = self.meta.get("crop_area")
         self._dir_tokens = None
@@ -106,7 +109,7 @@ class VLARolloutPolicy:
 
     @torch.no_grad()
     def act_chunk(self, obs) -> np.ndarray:
-        if not hasattr(self.policy, "encode"):  # a baseline without a VLM (experiments/): inputs -> chunk
+        if not hasattr(self.policy, "encode"):  # a baseline without a VLM (models/cnn_policy.py): inputs -> chunk
             return self._env_actions(self.policy.predict_actions(*self._inputs(obs))[0])
         _, ctx, _ = self._encode(obs)
         return self._env_actions(self.policy.action_head.predict(ctx)[0])
@@ -122,6 +125,8 @@ class VLARolloutPolicy:
         return chunk, int(logits[self._dir_tokens.to(logits.device)].argmax())
 
     def _direction_tokens(self) -> torch.Tensor | None:
+        if self._dir_tokens is None and not hasattr(self.policy, "backbone"):  # no language model to ask
+            self._dir_tokens = False
         if self._dir_tokens is None:
             try:
                 self._dir_tokens = torch.tensor([self.policy.backbone.token_id(w) for w in DIRECTION_WORDS])

@@ -72,9 +72,9 @@ class HeadWarmupConfig:
     locator_robot_noise: tuple[float, float] = (0.02, 0.15)
     # the wrist refinement's scenes (only for policy.locator.refine_camera): the gripper placed above the
     # target within `hover_radius` (m) at the refinement's heights, its heading turned up to `hover_yaw_range`
-    hover_scenes: int = 3000
+    hover_scenes: int = 6000
     hover_steps: int = 6000
-    hover_radius: float = 0.08
+    hover_radius: float = 0.06
     hover_yaw_range: float = 1.0
     # a folder of finished warm-ups (training/warm_start.py): a run whose warm-up inputs match an entry
     # loads it instead of recomputing it; null: always compute, keep nothing

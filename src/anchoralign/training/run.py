@@ -2,6 +2,8 @@
 
 - `task: policy` (default): finetune a VLA policy (training/train_policy.py).
 - `task: pretrain_vlm`: pretrain the tiny VLM (training/pretrain_vlm.py, `+experiment=pretrain_vlm`).
+- `task: cnn_policy`: the no-VLM baseline through the same pipeline (`+experiment=cnn_baseline`,
+  models/cnn_policy.py).
 
 Every check that can fail on the config alone runs here, before any data is collected or
 any model is built, so a typo costs seconds, not a collection.
@@ -16,7 +18,9 @@ from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger(__name__)
 
-TASKS = ("policy", "pretrain_vlm")
+TASKS = ("policy", "pretrain_vlm", "cnn_policy")
+# callbacks that read a VLM (its features, its answers): the no-VLM baseline has none
+VLM_CALLBACKS = ("head_warmup", "vqa_retention")
 
 
 class ConfigError(ValueError):
@@ -32,7 +36,7 @@ def validate_policy_config(cfg: DictConfig) -> None:
     from anchoralign.models.heads import HEADS
     from anchoralign.models.policy import FINETUNE_MODES, RAW_FEATURES
     from anchoralign.objectives.ablations import ABLATIONS
-    from anchoralign.training.module import ObjectiveConfig, OptimConfig
+    from anchoralign.training.module import ObjectiveConfig
 
     for node in ("data", "backbone", "action_head", "objective", "ablation", "trainer"):
         if _get(cfg, node) is None:
@@ -54,10 +58,7 @@ def validate_policy_config(cfg: DictConfig) -> None:
         raise ConfigError(f"objective: {e}") from e
     except ValueError as e:
         raise ConfigError(str(e)) from e
-    try:
-        OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"optim: {e}") from e
+    _check_optim_and_steps(cfg)
     # chunk size: the head's K must be the data's K
     k_head, k_data = _get(cfg, "action_head.chunk_size"), _get(cfg, "data.chunk_size")
     if k_head is None or k_data is None or int(k_head) != int(k_data):
@@ -101,21 +102,66 @@ def validate_policy_config(cfg: DictConfig) -> None:
         if vocab is None or rows < int(vocab):
             raise ConfigError(f"objective.lambda_fast > 0 needs a `fast` node and policy.action_tokens >= fast.vocab_size "
                               f"(got action_tokens={rows}, fast.vocab_size={vocab}); use +experiment=cotrain_ki")
-    # trainer
+    _check_replan(cfg, int(k_head))
+
+
+def _check_optim_and_steps(cfg: DictConfig) -> None:
+    from anchoralign.training.module import OptimConfig
+
+    try:
+        OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"optim: {e}") from e
     ms = _get(cfg, "trainer.max_steps")
     if ms is None or int(ms) < 1:
         raise ConfigError(f"trainer.max_steps must be >= 1 (training counts steps), got {ms}")
+
+
+def _check_replan(cfg: DictConfig, k: int) -> None:
     ev = _get(cfg, "eval") or {}
-    if cfg.get("eval_at_end") and ev.get("replan_every") is not None and not 1 <= int(ev["replan_every"]) <= int(k_head):
-        raise ConfigError(f"eval.replan_every must be in [1, {k_head}] or null, got {ev['replan_every']}")
+    if cfg.get("eval_at_end") and ev.get("replan_every") is not None and not 1 <= int(ev["replan_every"]) <= k:
+        raise ConfigError(f"eval.replan_every must be in [1, {k}] or null, got {ev['replan_every']}")
+
+
+def validate_cnn_config(cfg: DictConfig) -> None:
+    """`task: cnn_policy` (+experiment=cnn_baseline): the CNN's config, the data's K and size, no VLM callbacks."""
+    from hydra.utils import get_class
+
+    from anchoralign.models.cnn_policy import CNNPolicyConfig
+
+    for node in ("data", "cnn_policy", "optim", "trainer"):
+        if _get(cfg, node) is None:
+            raise ConfigError(f"task=cnn_policy needs a '{node}' node; use +experiment=cnn_baseline")
+    node = OmegaConf.to_container(cfg.cnn_policy, resolve=True)
+    target = node.pop("_target_", None)
+    if target is None or get_class(target) is not CNNPolicyConfig:
+        raise ConfigError(f"cnn_policy._target_ must be anchoralign.models.cnn_policy.CNNPolicyConfig, got {target!r}")
+    k, size = _get(cfg, "data.chunk_size"), _get(cfg, "data.image_size")
+    if k is None or int(k) < 1:
+        raise ConfigError(f"data.chunk_size must be >= 1, got {k}")
+    if size is None:
+        raise ConfigError("task=cnn_policy needs data.image_size (the CNN's input side; +experiment=cnn_baseline sets 64)")
+    try:
+        CNNPolicyConfig(**{**node, "chunk_size": int(k), "image_size": int(size)})
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"cnn_policy: {e}") from e
+    on = [n for n in VLM_CALLBACKS if _get(cfg, f"callbacks.{n}") is not None]
+    if on:
+        raise ConfigError(f"callbacks {on} read a VLM and the CNN baseline has none: set "
+                          + " ".join(f"callbacks.{n}=null" for n in on) + " (+experiment=cnn_baseline does)")
+    _check_optim_and_steps(cfg)
+    _check_replan(cfg, int(k))
 
 
 def validate_config(cfg: DictConfig) -> str:
     task = cfg.get("task", "policy")
     if task not in TASKS:
-        raise ConfigError(f"unknown task '{task}': use task=policy (default) or +experiment=pretrain_vlm")
+        raise ConfigError(f"unknown task '{task}': use task=policy (default), +experiment=pretrain_vlm or "
+                          "+experiment=cnn_baseline")
     if task == "policy":
         validate_policy_config(cfg)
+    elif task == "cnn_policy":
+        validate_cnn_config(cfg)
     return task
 
 

@@ -125,29 +125,14 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     datamodule.setup("fit")
     t_data = time.perf_counter() - t0 - t_collect
     sample = datamodule.train_set[0]
-    K_data = int(sample.actions.shape[0])
 
     # --- model -----------------------------------------------------------------------------
-    policy = build_policy(cfg)
-    if policy.chunk_size != K_data:
-        raise ValueError(f"the data yields chunks of K={K_data} but the action head predicts K={policy.chunk_size}: "
-                         "set action_head.chunk_size and data.chunk_size to the same value")
-    if sample.images.shape[0] != policy.backbone.num_cameras:
-        raise ValueError(f"the data has {sample.images.shape[0]} cameras, the backbone expects {policy.backbone.num_cameras}")
-    objective = ObjectiveConfig(**OmegaConf.to_container(cfg.objective, resolve=True), ablation=str(cfg.ablation.name))
-    optim = OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
-    meta = {**run_meta(datamodule, sample.images), "label_space": objective.label_space}
-    from anchoralign.training.cotrain import build_cotrain, fit_fast_tokenizer
-
-    # the co-training arms' inputs, built (and checked) before any training step
-    cotrain = build_cotrain(cfg, policy.backbone.num_cameras, int(sample.images.shape[-1]))
-    fast_tokenizer = fit_fast_tokenizer(cfg, datamodule)
-    module = AnchorAlignModule(policy, objective, optim, norm_stats=datamodule.norm_stats, config=resolved, meta=meta,
-                               cotrain=cotrain, fast_tokenizer=fast_tokenizer)
+    if cfg.get("task", "policy") == "cnn_policy":
+        policy, module = build_cnn_module(cfg, datamodule, sample, resolved)
+    else:
+        policy, module = build_vla_module(cfg, datamodule, sample, resolved)
     n_train = sum(p.numel() for p in policy.trainable_parameters())
     n_total = sum(p.numel() for p in policy.parameters())
-    log.info("policy: %.2fM parameters, %.2fM trainable (%s); head %s; objective %s",
-             n_total / 1e6, n_train / 1e6, policy.finetune, type(policy.action_head).__name__, objective)
 
     # --- fit ------------------------------------------------------------------------------
     callbacks = instantiate_named(cfg.get("callbacks"))
@@ -168,11 +153,12 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
 
     # --- export ---------------------------------------------------------------------------
     # the fitted FAST tokenizer (a resumed run: the checkpoint's) goes beside the weights, export/fast_tokenizer/
-    extras = {"fast_tokenizer": module.fast_tokenizer} if module.fast_tokenizer is not None else None
-    export_dir = export_policy(policy, out_dir / "export", resolved, datamodule.norm_stats, meta, components=extras)
+    fast = getattr(module, "fast_tokenizer", None)
+    extras = {"fast_tokenizer": fast} if fast is not None else None
+    export_dir = export_policy(policy, out_dir / "export", resolved, datamodule.norm_stats, module.meta, components=extras)
 
     metrics: dict[str, Any] = {
-        "task": "policy",
+        "task": str(cfg.get("task", "policy")),
         "experiment": list(cfg.get("tags") or []),
         "global_step": int(trainer.global_step),
         "final": losses,
@@ -215,6 +201,52 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     if "eval" in metrics:
         log.info("evaluation: %s", json.dumps(metrics["eval"], default=str))
     return metrics
+
+
+def build_vla_module(cfg: DictConfig, datamodule, sample, resolved: dict) -> tuple[VLAPolicy, AnchorAlignModule]:
+    """The VLA policy (conf/backbone, action_head, vla_policy) and its module (objective, optim, co-training)."""
+    policy = build_policy(cfg)
+    K_data = int(sample.actions.shape[0])
+    if policy.chunk_size != K_data:
+        raise ValueError(f"the data yields chunks of K={K_data} but the action head predicts K={policy.chunk_size}: "
+                         "set action_head.chunk_size and data.chunk_size to the same value")
+    if sample.images.shape[0] != policy.backbone.num_cameras:
+        raise ValueError(f"the data has {sample.images.shape[0]} cameras, the backbone expects {policy.backbone.num_cameras}")
+    objective = ObjectiveConfig(**OmegaConf.to_container(cfg.objective, resolve=True), ablation=str(cfg.ablation.name))
+    optim = OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
+    meta = {**run_meta(datamodule, sample.images), "label_space": objective.label_space}
+    from anchoralign.training.cotrain import build_cotrain, fit_fast_tokenizer
+
+    # the co-training arms' inputs, built (and checked) before any training step
+    cotrain = build_cotrain(cfg, policy.backbone.num_cameras, int(sample.images.shape[-1]))
+    fast_tokenizer = fit_fast_tokenizer(cfg, datamodule)
+    module = AnchorAlignModule(policy, objective, optim, norm_stats=datamodule.norm_stats, config=resolved, meta=meta,
+                               cotrain=cotrain, fast_tokenizer=fast_tokenizer)
+    n_train = sum(p.numel() for p in policy.trainable_parameters())
+    n_total = sum(p.numel() for p in policy.parameters())
+    log.info("policy: %.2fM parameters, %.2fM trainable (%s); head %s; objective %s",
+             n_total / 1e6, n_train / 1e6, policy.finetune, type(policy.action_head).__name__, objective)
+    return policy, module
+
+
+def build_cnn_module(cfg: DictConfig, datamodule, sample, resolved: dict):
+    """The no-VLM baseline (`+experiment=cnn_baseline`): `cnn_policy` sized to the data (chunk, cameras,
+    image size) with the training episodes' instruction words as its vocabulary."""
+    from anchoralign.models.cnn_policy import FiLMCNNPolicy, build_vocabulary
+    from anchoralign.training.cnn_module import CNNPolicyModule
+
+    instructions = [datamodule.source.instruction(e) for e in datamodule.train_episodes]
+    config = instantiate(cfg.cnn_policy, _convert_="all", chunk_size=int(sample.actions.shape[0]),
+                         num_cameras=int(sample.images.shape[0]), image_size=int(sample.images.shape[-1]),
+                         vocabulary=build_vocabulary(instructions), proprio_dim=int(sample.proprio.shape[-1]),
+                         action_dim=int(sample.actions.shape[-1]))
+    policy = FiLMCNNPolicy(config)
+    optim = OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
+    meta = {**run_meta(datamodule, sample.images), "label_space": "raw"}
+    module = CNNPolicyModule(policy, optim, norm_stats=datamodule.norm_stats, config=resolved, meta=meta)
+    log.info("policy: FiLM CNN (no VLM), %.2fM parameters, %s pool, %d-word vocabulary",
+             sum(p.numel() for p in policy.parameters()) / 1e6, config.pool, len(config.vocabulary))
+    return policy, module
 
 
 def warmup_time_line(warm: dict[str, Any], train_s: float) -> str:
