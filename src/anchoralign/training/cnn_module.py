@@ -17,7 +17,7 @@ from anchoralign.data.normalize import NormStats
 from anchoralign.data.schema import Batch
 from anchoralign.models.artefact import CKPT_KEY
 from anchoralign.models.cnn_policy import FiLMCNNPolicy
-from anchoralign.training.module import OptimConfig, lr_schedule
+from anchoralign.training.module import OptimConfig, lr_schedule, run_norm_stats, trainer_max_steps
 
 
 class CNNPolicyModule(pl.LightningModule):
@@ -47,13 +47,11 @@ class CNNPolicyModule(pl.LightningModule):
     def configure_optimizers(self):
         o = self.optim_cfg
         opt = torch.optim.AdamW(self.policy.trainable_parameters(), lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
-        max_steps = int(getattr(self.trainer, "max_steps", -1) or -1) if self._trainer is not None else -1
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": lr_schedule(opt, o, max_steps), "interval": "step"}}
+        return {"optimizer": opt,
+                "lr_scheduler": {"scheduler": lr_schedule(opt, o, trainer_max_steps(self)), "interval": "step"}}
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        stats = self.norm_stats
-        if stats is None and self._trainer is not None and getattr(self.trainer, "datamodule", None) is not None:
-            stats = getattr(self.trainer.datamodule, "norm_stats", None)
+        stats = run_norm_stats(self)
         checkpoint[CKPT_KEY] = {"config": self.run_config, "norm_stats": None if stats is None else stats.to_dict(),
                                 "chunk_size": self.policy.chunk_size, "action_dim": self.policy.action_dim,
                                 "meta": self.meta, "cnn_policy": self.policy.config.to_dict()}

@@ -116,6 +116,19 @@ def lr_schedule(optimizer: torch.optim.Optimizer, o: OptimConfig, max_steps: int
     return get_scheduler("constant_with_warmup", optimizer, num_warmup_steps=warm)
 
 
+def trainer_max_steps(module: pl.LightningModule) -> int:
+    """The attached Trainer's max_steps (the cosine schedule's horizon); -1 without a Trainer or a bound."""
+    return int(getattr(module.trainer, "max_steps", -1) or -1) if module._trainer is not None else -1
+
+
+def run_norm_stats(module: pl.LightningModule) -> NormStats | None:
+    """A module's own normalisation stats, else its trainer's datamodule's (after its setup)."""
+    stats = getattr(module, "norm_stats", None)
+    if stats is None and module._trainer is not None and getattr(module.trainer, "datamodule", None) is not None:
+        stats = getattr(module.trainer.datamodule, "norm_stats", None)
+    return stats
+
+
 @dataclass
 class CotrainVQA:
     """The VQA side of co-training: where items come from and how many join each robot batch."""
@@ -235,7 +248,7 @@ class AnchorAlignModule(pl.LightningModule):
         # Before the callbacks' on_fit_start (the head warm-up): a head that reads the answer relative to the
         # gripper un-normalises the proprio with the bounds this run normalises it with.
         if self.policy.reads_answer_relative:
-            stats = self._run_norm_stats()
+            stats = run_norm_stats(self)
             if stats is None:
                 raise ValueError("policy.locator.relative needs the run's proprio normalisation: fit with a datamodule "
                                  "that computes norm_stats, or pass norm_stats to the module")
@@ -291,20 +304,12 @@ class AnchorAlignModule(pl.LightningModule):
         groups = [{"params": [p for p in params if id(p) in bb], "lr": o.lr},
                   {"params": [p for p in params if id(p) not in bb], "lr": o.lr * o.head_lr_scale}]
         opt = torch.optim.AdamW([g for g in groups if g["params"]], lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
-        max_steps = int(getattr(self.trainer, "max_steps", -1) or -1) if self._trainer is not None else -1
-        sched = lr_schedule(opt, o, max_steps)
+        sched = lr_schedule(opt, o, trainer_max_steps(self))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     # ------------------------------------------------------------------ checkpoint payload
-    def _run_norm_stats(self) -> NormStats | None:
-        """The module's own normalisation stats, else its trainer's datamodule's (after its setup)."""
-        stats = self.norm_stats
-        if stats is None and self._trainer is not None and getattr(self.trainer, "datamodule", None) is not None:
-            stats = getattr(self.trainer.datamodule, "norm_stats", None)
-        return stats
-
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        stats = self._run_norm_stats()
+        stats = run_norm_stats(self)
         checkpoint[CKPT_KEY] = {
             "config": self.run_config,
             "norm_stats": None if stats is None else stats.to_dict(),

@@ -128,11 +128,12 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
 
     # --- model -----------------------------------------------------------------------------
     if cfg.get("task", "policy") == "cnn_policy":
-        policy, module = build_cnn_module(cfg, datamodule, sample, resolved)
+        policy, module, what = build_cnn_module(cfg, datamodule, sample, resolved)
     else:
-        policy, module = build_vla_module(cfg, datamodule, sample, resolved)
+        policy, module, what = build_vla_module(cfg, datamodule, sample, resolved)
     n_train = sum(p.numel() for p in policy.trainable_parameters())
     n_total = sum(p.numel() for p in policy.parameters())
+    log.info("policy: %.2fM parameters, %.2fM trainable; %s", n_total / 1e6, n_train / 1e6, what)
 
     # --- fit ------------------------------------------------------------------------------
     callbacks = instantiate_named(cfg.get("callbacks"))
@@ -203,8 +204,9 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     return metrics
 
 
-def build_vla_module(cfg: DictConfig, datamodule, sample, resolved: dict) -> tuple[VLAPolicy, AnchorAlignModule]:
-    """The VLA policy (conf/backbone, action_head, vla_policy) and its module (objective, optim, co-training)."""
+def build_vla_module(cfg: DictConfig, datamodule, sample, resolved: dict) -> tuple[VLAPolicy, AnchorAlignModule, str]:
+    """The VLA policy (conf/backbone, action_head, vla_policy), its module (objective, optim, co-training) and
+    a line saying what was built, for the log."""
     policy = build_policy(cfg)
     K_data = int(sample.actions.shape[0])
     if policy.chunk_size != K_data:
@@ -222,16 +224,12 @@ def build_vla_module(cfg: DictConfig, datamodule, sample, resolved: dict) -> tup
     fast_tokenizer = fit_fast_tokenizer(cfg, datamodule)
     module = AnchorAlignModule(policy, objective, optim, norm_stats=datamodule.norm_stats, config=resolved, meta=meta,
                                cotrain=cotrain, fast_tokenizer=fast_tokenizer)
-    n_train = sum(p.numel() for p in policy.trainable_parameters())
-    n_total = sum(p.numel() for p in policy.parameters())
-    log.info("policy: %.2fM parameters, %.2fM trainable (%s); head %s; objective %s",
-             n_total / 1e6, n_train / 1e6, policy.finetune, type(policy.action_head).__name__, objective)
-    return policy, module
+    return policy, module, f"{policy.finetune}; head {type(policy.action_head).__name__}; objective {objective}"
 
 
 def build_cnn_module(cfg: DictConfig, datamodule, sample, resolved: dict):
     """The no-VLM baseline (`+experiment=cnn_baseline`): `cnn_policy` sized to the data (chunk, cameras,
-    image size) with the training episodes' instruction words as its vocabulary."""
+    image size) with the training episodes' instruction words as its vocabulary; as build_vla_module."""
     from anchoralign.models.cnn_policy import FiLMCNNPolicy, build_vocabulary
     from anchoralign.training.cnn_module import CNNPolicyModule
 
@@ -244,9 +242,7 @@ def build_cnn_module(cfg: DictConfig, datamodule, sample, resolved: dict):
     optim = OptimConfig(**OmegaConf.to_container(cfg.optim, resolve=True))
     meta = {**run_meta(datamodule, sample.images), "label_space": "raw"}
     module = CNNPolicyModule(policy, optim, norm_stats=datamodule.norm_stats, config=resolved, meta=meta)
-    log.info("policy: FiLM CNN (no VLM), %.2fM parameters, %s pool, %d-word vocabulary",
-             sum(p.numel() for p in policy.parameters()) / 1e6, config.pool, len(config.vocabulary))
-    return policy, module
+    return policy, module, f"FiLM CNN (no VLM), {config.pool} pool, {len(config.vocabulary)}-word vocabulary"
 
 
 def warmup_time_line(warm: dict[str, Any], train_s: float) -> str:
