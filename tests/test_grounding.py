@@ -327,6 +327,32 @@ def test_episode_answers_latch_the_last_reading_frame_by_frame():
         per_episode(table, torch.tensor([0]))
 
 
+def test_episode_answers_hold_a_reading_over_the_frames_not_cached():
+    """head_warmup.frame_stride=N caches every N-th frame: each reading then stands for the N - 1 frames
+    after it (hold), as a rollout re-reading every N steps acts on its last reading in between."""
+    from anchoralign.models.grounding import episode_answers
+    from anchoralign.sim.tabletop.scene import TABLE_TOP_Z
+
+    cfg = LocatorConfig(refine_camera=1)
+    first = torch.tensor([[1.0, 0.0, 0.5, 0.0, 0.0]])
+    fr = torch.tensor([0, 2, 4])  # a 6-frame episode cached at stride 2 (frames 1, 3, 5 not read)
+    pos = torch.tensor([[0.1, 0.0, TABLE_TOP_Z + 0.1]]).expand(3, 3)  # hovering at the first answer
+    reading = torch.tensor([[0.01, 0.0], [0.02, 0.0], [0.03, 0.0]])
+    aa = _down_axis_angle(0.0)[None].expand(3, 3)
+    ep = torch.zeros(3, dtype=torch.long)
+    held = episode_answers(first, ep, fr, reading, pos, aa, cfg, hold=1)
+    xs = held[0, :, 0].tolist()
+    assert xs == pytest.approx([1.01, 1.01, 1.02, 1.02, 1.03], abs=1e-5), xs  # T = last cached frame + 1
+    # without hold the frames not read have no answer (a finetuning batch on them is refused)
+    bare = episode_answers(first, ep, fr, reading, pos, aa, cfg)
+    assert bool(bare[0, [1, 3]].isnan().all()) and torch.equal(bare[0, [0, 2, 4]], held[0, [0, 2, 4]])
+    # a hold shorter than the gap leaves the far frames NaN
+    sparse = episode_answers(first, ep[:2], torch.tensor([0, 4]), reading[[0, 2]], pos[:2], aa[:2], cfg, hold=2)
+    assert sparse[0, :3].isfinite().all() and bool(sparse[0, 3].isnan().all())
+    with pytest.raises(ValueError, match="hold must be >= 0"):
+        episode_answers(first, ep, fr, reading, pos, aa, cfg, hold=-1)
+
+
 def test_a_refining_rollout_moves_its_answer_only_near_the_target():
     import numpy as np
 

@@ -129,6 +129,8 @@ def test_train_py_warms_a_refining_locator_and_finetunes_on_its_per_frame_answer
                                              "callbacks.head_warmup.locator_batch_size=4",
                                              "callbacks.head_warmup.hover_scenes=6",
                                              "callbacks.head_warmup.hover_steps=30",
+                                             # every 3rd demo frame cached (the first test caches all)
+                                             "callbacks.head_warmup.frame_stride=3",
                                              "policy.locator.refine_camera=1", "policy.locator.relative=true"]))
     m = run_main(cfg)
     assert m["global_step"] == 3
@@ -138,7 +140,17 @@ def test_train_py_warms_a_refining_locator_and_finetunes_on_its_per_frame_answer
     ckpt = torch.load(next(tmp_path.rglob("last.ckpt")), map_location="cpu", weights_only=True)
     table = ckpt["anchoralign"]["episode_grounding"]
     assert table.dim() == 3 and table.shape[0] == 3 and table.shape[2] == 5  # [episodes, frames, 5]
-    assert bool(table[:, 0].isfinite().all())  # every episode's first frame has its answer
+    # frames 0, 3, 6, ... of the train episodes were cached; every frame of every episode has an answer
+    # (the one read at the last cached frame before it), which the finetuning batches read
+    from anchoralign.data.datamodule import split_episodes
+    from anchoralign.data.lerobot.reader import LeRobotSource
+
+    src = LeRobotSource(root=dataset)
+    lengths = [src.episode_length(e) for e in range(src.num_episodes)]
+    train_eps, _ = split_episodes(src.num_episodes, cfg.data.val_fraction, cfg.data.seed)
+    assert m["head_warmup"]["frames"] == sum(-(-lengths[e] // 3) for e in train_eps)
+    for e, n in enumerate(lengths):
+        assert bool(table[e, :n].isfinite().all()), (e, n)
     lp = load_policy(next(tmp_path.rglob("export")))
     assert lp.policy.refines_locator  # the export rebuilds the refinement
     # and carries the proprio bounds its relative reading un-normalises the gripper with (the run's own)

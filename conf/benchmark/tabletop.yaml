@@ -11,5 +11,7 @@ env:
 suites: [pick_place]
 axes:
   clean: [0]
-episodes_per_cell: 50
-seed: 0
+episodes_per_cell: 100   # the main job's figure: 100 episodes (a 50-episode rate is +-7 points at 80 %)
+# Seeds 0-4 were looked at while the default recipe was chosen (experiments/README.md): the main job
+# reports seed 5, which no choice used. Compare candidate recipes at eval.seed=1..4, never at 5.
+seed: 5

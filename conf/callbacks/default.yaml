@@ -29,12 +29,16 @@ vqa_retention:                  # held-out VQA accuracy of the backbone during f
 head_warmup:                    # LP-FT: the new action head first trains on cached backbone features (training/head_warmup.py)
   _target_: anchoralign.training.head_warmup.HeadWarmup
   # 2,500 cached steps at batch 64: val L_action 0.097 where 600 uncached LoRA steps reached 0.17
-  # (docs/design.md §6.8); ~3 steps/s on one core after a cache of the train frames (15,190 of the 200 demos:
-  # 1,198 s beside two other jobs)
+  # (docs/design.md §6.8); ~3 steps/s on one core after a cache of the train frames
   steps: 2500                   # 0: off
   batch_size: 64
   lr: 1.0e-3
   augmented_views: 0            # extra cached passes through the train augmentation
+  # cache every N-th demo frame, the wrist refinement's answer held for the N - 1 frames between (as a rollout
+  # re-reading every N steps holds it). 4 caches 3,864 of the 200 demos' 15,190 frames (155 s instead of
+  # 1,492 s here, beside other jobs) and got 78/100 at benchmark seed 1, where every frame gave 82/100: not
+  # adopted under the rule set before the run (>= 80; experiments/README.md, "frame stride")
+  frame_stride: 1
   cache_batch_size: 32          # frames per backbone pass while caching
   seed: ${oc.select:seed,0}
   # the policy's target locator (policy.locator): rendered scenes, ~28 ms each to render + ~22 ms to

@@ -259,10 +259,15 @@ def refine_answer(first: torch.Tensor, current: torch.Tensor, offset: torch.Tens
 
 
 def episode_answers(first: torch.Tensor, episode: torch.Tensor, frame: torch.Tensor, offset: torch.Tensor,
-                    eef_pos: torch.Tensor, eef_axis_angle: torch.Tensor, cfg: LocatorConfig) -> torch.Tensor:
+                    eef_pos: torch.Tensor, eef_axis_angle: torch.Tensor, cfg: LocatorConfig,
+                    hold: int = 0) -> torch.Tensor:
     """[E, T, 5] what a refining policy acts on at every frame of every episode: `refine_answer` applied
     frame by frame from each episode's first answer (`first`, a first_frame_table), as a rollout applies
-    it. Inputs per cached frame (any order, duplicates allowed); frames absent from them are NaN."""
+    it. Inputs per cached frame (any order, duplicates allowed). A frame absent from them keeps the
+    answer of the last present frame up to `hold` frames before it, as a rollout that re-reads every
+    `hold + 1` steps holds its answer in between; further from one it is NaN."""
+    if int(hold) < 0:
+        raise ValueError(f"episode_answers: hold must be >= 0 frames, got {hold}")
     ep, fr = episode.long(), frame.long()
     T = int(fr.max()) + 1 if len(fr) else 0
     if len(ep) and int(ep.max()) >= first.shape[0]:  # episodes without a first answer: NaN rows, refused when read
@@ -275,10 +280,12 @@ def episode_answers(first: torch.Tensor, episode: torch.Tensor, frame: torch.Ten
     seen[ep, fr] = True
     table = torch.full((E, T, first.shape[1]), float("nan"))
     state = first.float().clone()
+    since = torch.full((E,), int(hold) + 1)  # frames since the last present one (none yet: out of reach)
     for t in range(T):
         new = refine_answer(first, state, dense["off"][:, t], dense["pos"][:, t], dense["aa"][:, t], cfg)
         state = torch.where(seen[:, t].unsqueeze(1), new, state)
-        table[:, t] = torch.where(seen[:, t].unsqueeze(1), state, table[:, t])
+        since = torch.where(seen[:, t], 0, since + 1)
+        table[:, t] = torch.where((since <= int(hold)).unsqueeze(1), state, table[:, t])
     return table
 
 

@@ -62,6 +62,10 @@ class HeadWarmupConfig:
     weight_decay: float = 0.01
     min_lr_ratio: float = 0.1  # cosine from lr to lr * min_lr_ratio
     augmented_views: int = 0  # extra cached passes over the train frames through the train augmentation
+    # cache every N-th frame of each demo (from its first): neighbouring frames at 20 Hz look alike, and
+    # the wrist refinement's answer is then held for N frames, as a rollout that re-reads every N steps
+    # holds it (eval.replan_every); 1: every frame
+    frame_stride: int = 1
     cache_batch_size: int = 32
     seed: int = 0
     # the target locator's scenes (only for a policy with policy.locator; data/grounding.py)
@@ -84,6 +88,8 @@ class HeadWarmupConfig:
         if int(self.steps) < 0 or int(self.batch_size) < 1 or int(self.cache_batch_size) < 1:
             raise ValueError(f"head_warmup: steps must be >= 0 and batch sizes >= 1, got steps={self.steps}, "
                              f"batch_size={self.batch_size}, cache_batch_size={self.cache_batch_size}")
+        if int(self.frame_stride) < 1:
+            raise ValueError(f"head_warmup.frame_stride must be >= 1 (1: every demo frame), got {self.frame_stride}")
         if not self.lr > 0 or not 0 <= self.min_lr_ratio <= 1 or int(self.augmented_views) < 0:
             raise ValueError(f"head_warmup: lr must be > 0, min_lr_ratio in [0, 1], augmented_views >= 0; got "
                              f"lr={self.lr}, min_lr_ratio={self.min_lr_ratio}, augmented_views={self.augmented_views}")
@@ -286,11 +292,13 @@ def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, pro
     return {**errors, "loss": last}
 
 
-def answer_frames(policy, pl_module, train: CachedContexts, val: CachedContexts | None, source=None) -> None:
+def answer_frames(policy, pl_module, train: CachedContexts, val: CachedContexts | None, source=None,
+                  hold: int = 0) -> None:
     """The locator's answers the head will read on the cached demo frames, as it reads them in
     rollouts: every frame's own (`read_at: every`), its episode's first frame's (`read_at: first`), or
     that refined by the wrist camera as the episode reached the frame (`refine_camera`; `source`, the
-    DataModule's EpisodeSource, gives the frames' raw proprio). The table of the last two also feeds
+    DataModule's EpisodeSource, gives the frames' raw proprio; `hold`: each refined answer also stands for
+    the uncached frames after it, models.grounding.episode_answers). The table of the last two also feeds
     finetuning, through `pl_module.set_episode_grounding`."""
     from anchoralign.models.grounding import per_episode
 
@@ -299,14 +307,14 @@ def answer_frames(policy, pl_module, train: CachedContexts, val: CachedContexts 
         for p in parts:
             p.grounding = locate(policy, p)
         return
-    table = episode_table(policy, parts, source)
+    table = episode_table(policy, parts, source, hold)
     for p in parts:
         p.grounding = per_episode(table, p.episode, p.frame)
     if hasattr(pl_module, "set_episode_grounding"):
         pl_module.set_episode_grounding(table)
 
 
-def episode_table(policy, parts: list[CachedContexts], source=None) -> torch.Tensor:
+def episode_table(policy, parts: list[CachedContexts], source=None, hold: int = 0) -> torch.Tensor:
     """The answers a `read_at: first` policy acts on for these caches' episodes: the first-frame table
     (models.grounding.first_frame_table, [E, 5]: the locator reads only frames 0), or with the wrist
     refinement the per-frame one (models.grounding.episode_answers, [E, T, 5]: every cached frame's
@@ -327,7 +335,7 @@ def episode_table(policy, parts: list[CachedContexts], source=None) -> torch.Ten
     ep, fr = torch.cat([p.episode for p in parts]), torch.cat([p.frame for p in parts])
     raw = raw_proprio(source, ep, fr)
     offsets = torch.cat([locate(policy, p, module=policy.offset_locator) for p in parts])
-    return episode_answers(table, ep, fr, offsets, raw[:, :3], raw[:, 3:6], policy.locator.cfg)
+    return episode_answers(table, ep, fr, offsets, raw[:, :3], raw[:, 3:6], policy.locator.cfg, hold=hold)
 
 
 def raw_proprio(source, episode: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
@@ -368,7 +376,9 @@ class EvalViewCollate:
 
 def cache_datamodule(policy, datamodule, cfg: HeadWarmupConfig, progress: bool = True) -> tuple[CachedContexts, CachedContexts | None]:
     """The train split as the rollout sees it (plus `augmented_views` passes through the train
-    augmentation) and the val split, also as the rollout sees it."""
+    augmentation) and the val split, also as the rollout sees it; every `frame_stride`-th frame of each."""
+    from torch.utils.data import Subset
+
     from anchoralign.data.datamodule import AugmentCollate
 
     aug = getattr(datamodule, "augment", None)
@@ -378,6 +388,8 @@ def cache_datamodule(policy, datamodule, cfg: HeadWarmupConfig, progress: bool =
     workers = int(getattr(datamodule, "num_workers", 0) or 0)
 
     def loader(ds, collate_fn):
+        if int(cfg.frame_stride) > 1:
+            ds = Subset(ds, ds.strided_frames(int(cfg.frame_stride)).tolist())
         return DataLoader(ds, batch_size=bs, collate_fn=collate_fn, num_workers=workers)
 
     parts = [cache_contexts(policy, loader(datamodule.train_set, eval_view), "cache train frames", progress)]
@@ -479,7 +491,7 @@ class HeadWarmup(pl.Callback):
         t_cache = time.perf_counter() - t0
         if getattr(policy, "locator", None) is not None:
             self.result.update(self._warm_locator(policy, dm, log_fn, trainer.is_global_zero))
-            answer_frames(policy, pl_module, train, val, dm.source)
+            answer_frames(policy, pl_module, train, val, dm.source, hold=int(self.cfg.frame_stride) - 1)
         t1 = time.perf_counter()
         before_val = head_l1(policy, val) if val is not None else float("nan")
         curve = fit_head(policy, train, self.cfg, log_fn, progress=trainer.is_global_zero)
