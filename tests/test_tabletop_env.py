@@ -182,3 +182,19 @@ def test_an_env_dropped_without_close_leaves_newer_envs_frames_intact():
     for cam in ref_seg:
         np.testing.assert_array_equal(seg[cam], ref_seg[cam])
     new.close()
+
+
+@pytest.mark.subprocess
+def test_a_process_that_exits_with_an_env_open_prints_nothing():
+    """Rollout workers exit with their env still open: its __del__ then runs while the interpreter tears
+    its modules down, and used to print "Exception ignored ... 'NoneType' object is not callable"."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("from anchoralign.sim.tabletop import TabletopEnv, TabletopConfig\n"
+            "env = TabletopEnv(TabletopConfig())\nenv.reset(0)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa")})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "Exception ignored" not in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]

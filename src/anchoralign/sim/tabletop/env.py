@@ -13,6 +13,8 @@ may be open or closed.
 
 from __future__ import annotations
 
+import atexit
+import weakref
 from dataclasses import dataclass
 
 import mujoco
@@ -71,6 +73,19 @@ class Observation:
     instruction: str
 
 
+# Envs whose renderer is still open. A process that exits with one open (a rollout worker does) closes
+# them at exit, while the modules are intact: left to __del__ during interpreter teardown, our
+# close_renderer and mujoco's own GL cleanup find their module globals already None and print
+# "Exception ignored ... 'NoneType' object is not callable" from every worker.
+_OPEN_ENVS: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_envs() -> None:
+    for env in list(_OPEN_ENVS):
+        env._close_renderer()
+
+
 class TabletopEnv:
     def __init__(self, cfg: TabletopConfig | None = None):
         import robosuite
@@ -94,6 +109,7 @@ class TabletopEnv:
             self._use_light_robot_look()
         self.model.vis.quality.offsamples = 0  # no multisampling: OSMesa renders on the CPU
         self._renderer = mujoco.Renderer(self.model, cfg.image_size, cfg.image_size)
+        _OPEN_ENVS.add(self)
         self._vopt = mujoco.MjvOption()
         self._vopt.geomgroup[:] = 0
         self._vopt.geomgroup[VISIBLE_GROUP] = 1
