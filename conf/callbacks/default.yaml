@@ -35,9 +35,10 @@ head_warmup:                    # LP-FT: the new action head first trains on cac
   lr: 1.0e-3
   augmented_views: 0            # extra cached passes through the train augmentation
   # cache every N-th demo frame, the wrist refinement's answer held for the N - 1 frames between (as a rollout
-  # re-reading every N steps holds it). 4 caches 3,864 of the 200 demos' 15,190 frames (155 s instead of
-  # 1,492 s here, beside other jobs) and got 78/100 at benchmark seed 1, where every frame gave 82/100: not
-  # adopted under the rule set before the run (>= 80; experiments/README.md, "frame stride")
+  # re-reading every N steps holds it). 4 caches 3,864 of the 200 demos' 15,190 frames (155 s beside one job,
+  # where every frame took 414-1,492 s beside one to three) and got 78/100 at benchmark seed 1, where every
+  # frame gave 82/100: not adopted under the rule set before the run (>= 80; experiments/README.md,
+  # "frame stride")
   frame_stride: 1
   cache_batch_size: 32          # frames per backbone pass while caching
   seed: ${oc.select:seed,0}

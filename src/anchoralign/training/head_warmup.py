@@ -63,8 +63,8 @@ class HeadWarmupConfig:
     min_lr_ratio: float = 0.1  # cosine from lr to lr * min_lr_ratio
     augmented_views: int = 0  # extra cached passes over the train frames through the train augmentation
     # cache every N-th frame of each demo (from its first): neighbouring frames at 20 Hz look alike, and
-    # the wrist refinement's answer is then held for N frames, as a rollout that re-reads every N steps
-    # holds it (eval.replan_every); 1: every frame
+    # the wrist refinement's answer is then held over the N - 1 frames between, as a rollout that re-reads
+    # every N steps (eval.replan_every) holds it; 1: every frame
     frame_stride: int = 1
     cache_batch_size: int = 32
     seed: int = 0
