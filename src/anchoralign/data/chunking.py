@@ -58,13 +58,13 @@ class ChunkDataset(Dataset):
 
     def first_frames(self) -> np.ndarray:
         """Dataset indices of each episode's first frame."""
-        return self.strided_frames(0)
+        return np.flatnonzero(self._t_of == 0)
 
     def strided_frames(self, stride: int) -> np.ndarray:
-        """Dataset indices of every `stride`-th frame of each episode, from its first (0: the first only)."""
-        if int(stride) < 0:
-            raise ValueError(f"frame stride must be >= 0, got {stride}")
-        return np.flatnonzero(self._t_of == 0 if int(stride) == 0 else self._t_of % int(stride) == 0)
+        """Dataset indices of every `stride`-th frame of each episode, from its first."""
+        if int(stride) < 1:
+            raise ValueError(f"frame stride must be >= 1, got {stride}")
+        return np.flatnonzero(self._t_of % int(stride) == 0)
 
     def chunk_indices(self, ep: int, t: int) -> tuple[np.ndarray, np.ndarray]:
         """(clamped step indices [K], is_pad [K]) for step t of episode ep."""

@@ -1,6 +1,35 @@
-"""Closing a `mujoco.Renderer` without damaging the renderers that outlive it."""
+"""Opening and closing `mujoco.Renderer`s without damaging the renderers that outlive them."""
 
 from __future__ import annotations
+
+import atexit
+import weakref
+
+# Renderers made by open_renderer and not yet closed. A process that exits with one open (every rollout
+# worker does) closes them at exit, while the modules are intact: left to __del__ during interpreter
+# teardown, close_renderer and mujoco's own GL cleanup find their module globals already None and print
+# "Exception ignored ... 'NoneType' object is not callable".
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+
+
+def open_renderer(model, height: int, width: int):
+    """A `mujoco.Renderer` for `model`, closed by close_renderer at process exit if still open then."""
+    import mujoco
+
+    renderer = mujoco.Renderer(model, height, width)
+    _OPEN.add(renderer)
+    return renderer
+
+
+def renderer_is_open(renderer) -> bool:
+    """Whether close_renderer (or mujoco's close) has not yet run on it."""
+    return getattr(renderer, "_gl_context", None) is not None or getattr(renderer, "_mjr_context", None) is not None
+
+
+@atexit.register
+def _close_open_renderers() -> None:
+    for renderer in list(_OPEN):
+        close_renderer(renderer)
 
 
 def close_renderer(renderer) -> None:
@@ -18,3 +47,4 @@ def close_renderer(renderer) -> None:
         mjr.free()
         renderer._mjr_context = None
     renderer.close()
+    _OPEN.discard(renderer)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from anchoralign.sim.perturbations.base import EpisodeSpec, Perturbation, SimContext, episode_rng
-from anchoralign.sim.rendering import close_renderer
+from anchoralign.sim.rendering import close_renderer, open_renderer
 
 from .perturbations import MW_AXES, VALID_AXES, MWScene
 from .tasks import MT10, instruction
@@ -119,7 +119,6 @@ class MetaWorldEvalEnv:
     def _env(self, task: str):
         if task not in self._envs:
             import metaworld
-            import mujoco
 
             if task not in metaworld.env_dict.ALL_V3_ENVIRONMENTS:
                 raise ValueError(f"unknown Meta-World task {task!r}; e.g. {', '.join(MT10[:4])}")
@@ -129,7 +128,7 @@ class MetaWorldEvalEnv:
             # A 4096² shadow map costs ~85% of a CPU (OSMesa) frame; 512² looks the same at 64 px.
             env.model.vis.quality.shadowsize = 512
             self._envs[task], self._bench[task] = env, mt1
-            self._renderers[task] = mujoco.Renderer(env.model, self.cfg.image_size, self.cfg.image_size)
+            self._renderers[task] = open_renderer(env.model, self.cfg.image_size, self.cfg.image_size)
         return self._envs[task]
 
     def context(self) -> SimContext:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ..rendering import close_renderer
+from ..rendering import close_renderer, open_renderer
 from .base import EpisodeSpec, Perturbation, SimContext, episode_rng
 
 BACKGROUND_GEOMS = (
@@ -70,13 +70,11 @@ class TabletopEvalEnv:
         """The lighting axis may switch shadows on; with MuJoCo's 4096² default map a CPU frame is
         ~12x slower. The map size is fixed when the render context is made, so remake it at 512²
         (no effect on clean frames: the world's light casts no shadow)."""
-        import mujoco
-
         env = self.base_env
         env.model.vis.quality.shadowsize = 512
         old = env._renderer
         close_renderer(old)
-        env._renderer = mujoco.Renderer(env.model, old.height, old.width)
+        env._renderer = open_renderer(env.model, old.height, old.width)
 
     # ---- handles for the model hooks -----------------------------------------------------------
     def context(self) -> SimContext:

@@ -13,15 +13,13 @@ may be open or closed.
 
 from __future__ import annotations
 
-import atexit
-import weakref
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 from robosuite.utils.transform_utils import quat2axisangle  # LIBERO's state convention
 
-from ..rendering import close_renderer
+from ..rendering import close_renderer, open_renderer, renderer_is_open
 from .objects import HIDDEN_GROUP, VISIBLE_GROUP
 from .scene import PLATE_HALF_THICKNESS, PLATE_RADIUS, TABLE_TOP_Z, SceneSpec, sample_scene
 from .task import FRONT_CAMERA, WRIST_CAMERA, TabletopTask
@@ -73,19 +71,6 @@ class Observation:
     instruction: str
 
 
-# Envs whose renderer is still open. A process that exits with one open (a rollout worker does) closes
-# them at exit, while the modules are intact: left to __del__ during interpreter teardown, our
-# close_renderer and mujoco's own GL cleanup find their module globals already None and print
-# "Exception ignored ... 'NoneType' object is not callable" from every worker.
-_OPEN_ENVS: weakref.WeakSet = weakref.WeakSet()
-
-
-@atexit.register
-def _close_open_envs() -> None:
-    for env in list(_OPEN_ENVS):
-        env._close_renderer()
-
-
 class TabletopEnv:
     def __init__(self, cfg: TabletopConfig | None = None):
         import robosuite
@@ -108,8 +93,7 @@ class TabletopEnv:
         if cfg.light_robot:
             self._use_light_robot_look()
         self.model.vis.quality.offsamples = 0  # no multisampling: OSMesa renders on the CPU
-        self._renderer = mujoco.Renderer(self.model, cfg.image_size, cfg.image_size)
-        _OPEN_ENVS.add(self)
+        self._renderer = open_renderer(self.model, cfg.image_size, cfg.image_size)
         self._vopt = mujoco.MjvOption()
         self._vopt.geomgroup[:] = 0
         self._vopt.geomgroup[VISIBLE_GROUP] = 1
@@ -168,10 +152,13 @@ class TabletopEnv:
         self._close_renderer()
         self.task.close()
 
-    def _close_renderer(self) -> None:
-        if getattr(self, "_renderer", None) is not None:
-            close_renderer(self._renderer)
-            self._renderer = None
+    def _close_renderer(self, _is_open=renderer_is_open, _close=close_renderer) -> None:
+        # The helpers are bound as defaults: __del__ may run during interpreter teardown, when the module's
+        # globals are already None; the renderer was closed at exit then (sim/rendering.py), and nothing runs.
+        r = getattr(self, "_renderer", None)
+        if r is not None and _is_open(r):
+            _close(r)
+        self._renderer = None
 
     def __del__(self) -> None:
         # an env dropped without close() must not take a newer env's frames with it (sim/rendering.py)
