@@ -229,3 +229,68 @@ def test_frozen_stems_are_computed_once_per_batch_for_student_and_anchor():
         p.requires_grad_(True)
     bb(x, instr), bb(x, instr)
     assert len(calls) == 6  # trainable stems never cache
+
+
+@pytest.mark.mujoco
+def test_referent_loss_reads_the_answer_state_and_teaches_where_the_named_things_are(tmp_path):
+    """pretrain.referent_loss_weight: the LM's state at each question's answer regresses the position of
+    what the question names; the state is the one the first answer token is predicted from."""
+    from anchoralign.data.vqa import VQACorpus, collect_vqa
+    from anchoralign.models.backbones.tiny import build_tiny_vlm
+    from anchoralign.training.pretrain_vlm import SceneQADataset, VLMPretrainModule
+
+    collect_vqa(n_scenes=3, out=tmp_path / "c", seed=0, image_size=32, heldout_fraction=0.0, progress=False)
+    ds = SceneQADataset(VQACorpus(tmp_path / "c", "all"), patch_grid=8)
+    batch = ds.collate([0, 1, 2])
+    n_q = sum(len(q) for q in batch["questions"])
+    assert batch["referent_xyz"].shape == (n_q, 2, 3) and batch["referent_mask"].shape == (n_q, 2)
+    types = [t for i in range(3) for _, _, t in ds.qas[i]]
+    named = batch["referent_mask"].any(1)
+    assert not any(named[k] for k, t in enumerate(types) if t in ("count", "exist", "caption", "word"))
+    assert all(batch["referent_mask"][k].all() for k, t in enumerate(types) if t in ("relation", "gripper", "task_direction"))
+    torch.manual_seed(0)
+    bb = build_tiny_vlm(seed=0).eval()
+    # the returned state is the one that predicts each question's first answer token
+    q1, a1 = batch["questions"][0][:3], batch["answers"][0][:3]
+    loss, states, question = bb.packed_answer_loss(batch["images"][:1], [q1], [a1], return_states=True)
+    n_answer = [len(bb._encode([bb.prompt.answer_text(a)])[0]) for a in a1]  # answer tokens + end
+    assert question.tolist() == [k for k in range(3) for _ in range(n_answer[k])]
+    assert states.shape == (sum(n_answer), bb.hidden_size)
+    assert torch.allclose(loss, bb.packed_answer_loss(batch["images"][:1], [q1], [a1]))
+    with torch.no_grad():
+        for k, q in enumerate(q1):  # the question's prompt alone, decoded causally: its last state
+            out = bb.decoder(**_prompt_inputs(bb, batch["images"][:1], q))
+            assert torch.allclose(states[int((question == k).nonzero()[0])], out.last_hidden_state[0, -1], atol=1e-5)
+    _, _, question = bb.packed_answer_loss(batch["images"][:2], batch["questions"][:2], batch["answers"][:2],
+                                           return_states=True)
+    assert question.unique().tolist() == list(range(len(batch["questions"][0]) + len(batch["questions"][1])))
+    m = VLMPretrainModule(build_tiny_vlm(seed=0), lr=3e-3, patch_loss_weight=1.0, referent_loss_weight=1.0)
+    answer, terms = m._losses(batch, "question")
+    assert answer is not None and "referent" in terms
+    terms["referent"][0].backward()
+    assert m.referent_head.weight.grad.abs().sum() > 0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in m.backbone.named_parameters()
+               if n.startswith("language_model."))
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    start = None
+    for _ in range(60):
+        opt.zero_grad()
+        _, terms = m._losses(batch, "question")
+        start = float(terms["referent"][0].detach()) if start is None else start
+        terms["referent"][0].backward()
+        opt.step()
+    tgt = batch["referent_xyz"][batch["referent_mask"]]
+    mean_guess = float(torch.nn.functional.smooth_l1_loss(tgt.mean(0).expand_as(tgt), tgt, beta=0.1))
+    assert float(terms["referent"][0].detach()) < 0.8 * mean_guess  # beats the best constant: it reads the input
+    with pytest.raises(ValueError, match="referent_loss_weight must be >= 0"):
+        VLMPretrainModule(build_tiny_vlm(seed=0), referent_loss_weight=-1.0)
+    no_dense = {k: v for k, v in batch.items() if not k.startswith("referent_")}
+    with pytest.raises(ValueError, match="needs the dense targets"):
+        m._losses(no_dense, "question")
+
+
+def _prompt_inputs(bb, images, question):
+    """The decoder inputs of one question prompt after the image tokens, as `forward` builds them."""
+    a = bb._assemble(bb.embed_images(images), bb._encode([bb.prompt.question_prompt(question)]), None)
+    return {"inputs_embeds": a.inputs_embeds, "attention_mask": a.attention_mask, "position_ids": a.position_ids,
+            "use_cache": False}

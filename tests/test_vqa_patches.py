@@ -53,3 +53,37 @@ def test_object_patch_weights_pool_each_visible_object():
     assert c.tolist() == [COLOURS.index(SCENE["objects"][0]["colour"]), -100, -100]
     with pytest.raises(ValueError, match="max_objects=1"):
         object_patch_weights(seg, SCENE, grid=2, max_objects=1)
+
+
+def test_question_referents_name_things_in_order_of_mention():
+    from anchoralign.data.vqa_patches import question_referents
+    from anchoralign.sim.tabletop.scene import TABLE_TOP_Z, VQA_REGION
+    from anchoralign.sim.tabletop.vocabulary import instruction_for
+    from anchoralign.sim.tabletop.vqa import T_TASK_DIRECTION
+
+    (x0, x1), (y0, y1) = VQA_REGION
+    scene = {"objects": [{"colour": "red", "shape": "mug", "xy": [x1, y0]},  # front, right corner: (1, -1)
+                         {"colour": "blue", "shape": "cube", "xy": [(x0 + x1) / 2, (y0 + y1) / 2], "scale": 1.0},
+                         {"colour": "blue", "shape": "can", "xy": [x0, y1]}],
+             "plates": [{"xy": [x0, y0]}], "eef_pos": [x1, y1, TABLE_TOP_Z + 0.2]}
+    pts, mask = question_referents("is the red mug left of the plate ?", "relation", scene)
+    assert mask.tolist() == [True, True]
+    np.testing.assert_allclose(pts[0, :2], [1, -1], atol=1e-6)
+    np.testing.assert_allclose(pts[1], [-1, -1, 0], atol=1e-6)  # the plate: its centre at the table top
+    assert pts[0, 2] > 0  # the mug's centre is above the table
+    pts, mask = question_referents("which way should the gripper move to reach the blue cube ?", "gripper", scene)
+    np.testing.assert_allclose(pts[0], [1, 1, 2.0], atol=1e-6)  # gripper first: 20 cm up = 2 (units of 10 cm)
+    np.testing.assert_allclose(pts[1, :2], [0, 0], atol=1e-6)
+    pts, mask = question_referents("what colour is the can ?", "colour", scene)  # a bare shape names its object
+    assert mask.tolist() == [True, False]
+    np.testing.assert_allclose(pts[0, :2], [-1, 1], atol=1e-6)
+    task = T_TASK_DIRECTION[0].format(task=instruction_for("red", "mug"))  # names the plate: it is not a referent
+    pts, mask = question_referents(task, "task_direction", scene)
+    assert mask.tolist() == [True, True]
+    np.testing.assert_allclose(pts[0, :2], [1, -1], atol=1e-6)
+    np.testing.assert_allclose(pts[1], [1, 1, 2.0], atol=1e-6)
+    assert not question_referents("what shape is the blue object ?", "shape", scene)[1].any()  # two blue things
+    assert not question_referents("is there a red mug ?", "exist", scene)[1].any()  # not about one thing
+    assert not question_referents("how many mugs are there ?", "count", scene)[1].any()
+    no_eef = {k: v for k, v in scene.items() if k != "eef_pos"}
+    assert question_referents("which way is the gripper from the red mug ?", "gripper", no_eef)[1].tolist() == [False, True]

@@ -124,3 +124,67 @@ def object_patch_weights(seg: np.ndarray, scene: dict, grid: int, max_objects: i
             labels[k] = SHAPES.index(o["shape"])
             colours[k] = COLOURS.index(o["colour"])
     return weights, labels, colours
+
+
+# The things a question is about, in the order it names them: up to REFERENT_SLOTS of them.
+REFERENT_SLOTS = 2
+REFERENT_DIMS = ("x", "y", "z")  # as patch_geometry's first three columns
+_TASK_QTYPES = ("task_direction", "task_done")  # about fetching an object: the object, then the gripper
+
+
+def _point(thing: str, scene: dict) -> np.ndarray | None:
+    """patch_geometry's normalised (x, y, z) of "red mug", "plate" or "gripper" in `scene`; None when
+    the name is absent or ambiguous (two red mugs)."""
+    if thing == "gripper":
+        if "eef_pos" not in scene:
+            return None
+        x, y, z = scene["eef_pos"]
+    elif thing == "plate":
+        plates = scene.get("plates", [])
+        if len(plates) != 1:
+            return None
+        (x, y), z = plates[0]["xy"], TABLE_TOP_Z
+    else:
+        hits = [o for o in scene["objects"] if thing in (f"{o['colour']} {o['shape']}", o["shape"], o["colour"])]
+        if len(hits) != 1:
+            return None
+        o = hits[0]
+        (x, y), z = o["xy"], TABLE_TOP_Z + SHAPE_GEOMETRY[o["shape"]].height * float(o.get("scale", 1.0)) / 2
+    xy = (np.array([x, y]) - _REGION_CENTRE) / _REGION_HALF
+    return np.array([xy[0], xy[1], (z - TABLE_TOP_Z) / 0.1], np.float32)
+
+
+def question_referents(question: str, qtype: str, scene: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Where the things a question names are: (float32 [REFERENT_SLOTS, 3], bool [REFERENT_SLOTS]).
+
+    Slots follow the order of mention ("which way is the red mug from the plate ?": the mug, then the
+    plate; "which way should the gripper move to reach the can ?": the gripper, then the can); the
+    task templates name the object, and the gripper fills the second slot (their answers are about the
+    gripper's next move). A bare shape or colour ("what colour is the mug ?") names the one object that
+    has it. Questions about no single thing (count, exist, captions, word facts) get an empty mask, as
+    does a name the scene holds twice. These are pretraining's referent targets: the LM's state at the
+    answer learns where what the question is about is (`pretrain.referent_loss_weight`)."""
+    out = np.zeros((REFERENT_SLOTS, len(REFERENT_DIMS)), np.float32)
+    mask = np.zeros(REFERENT_SLOTS, bool)
+    if qtype in ("count", "exist", "caption", "word"):
+        return out, mask
+    words = question.replace("?", " ").replace(".", " ").replace(":", " ").split()
+    names: list[tuple[int, str]] = []
+    k = 0
+    while k < len(words):
+        w = words[k]
+        if w in COLOURS and k + 1 < len(words) and words[k + 1] in SHAPES:
+            names.append((k, f"{w} {words[k + 1]}"))
+            k += 2
+            continue
+        if w in SHAPES or w in COLOURS or w in ("plate", "gripper"):
+            names.append((k, w))
+        k += 1
+    things = [n for _, n in names]
+    if qtype in _TASK_QTYPES:
+        things = [t for t in things if t not in ("plate", "gripper")][:1] + ["gripper"]
+    for slot, thing in enumerate(things[:REFERENT_SLOTS]):
+        p = _point(thing, scene)
+        if p is not None:
+            out[slot], mask[slot] = p, True
+    return out, mask

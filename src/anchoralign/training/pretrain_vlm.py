@@ -85,6 +85,7 @@ class SceneQADataset(Dataset):
         self.qas = [by_scene[s] for s in self.scene_ids]
         # dense vision targets [scenes, cameras * grid^2] (data/vqa_patches.py), when asked for
         self.dense: dict[str, torch.Tensor] = {}
+        self.referents: list[tuple[torch.Tensor, torch.Tensor]] = []
         if patch_grid:
             from anchoralign.data.vqa_patches import object_patch_weights, patch_geometry, patch_targets
 
@@ -98,6 +99,14 @@ class SceneQADataset(Dataset):
                     parts = [t[k] for t in per_cam]  # patches concatenate over cameras; objects stack per camera
                     cols[key].append(np.concatenate(parts) if key.startswith("patch_") else np.stack(parts))
             self.dense = {k: torch.from_numpy(np.stack(v)) for k, v in cols.items()}
+            # per question, where the things it names are (the referent loss); ragged over scenes
+            from anchoralign.data.vqa_patches import question_referents
+
+            self.referents = []
+            for sid, qas in zip(self.scene_ids, self.qas):
+                scene = corpus.scene(sid)
+                pts, masks = zip(*(question_referents(q, t, scene) for q, _, t in qas))
+                self.referents.append((torch.from_numpy(np.stack(pts)), torch.from_numpy(np.stack(masks))))
 
     def __len__(self) -> int:
         return len(self.scene_ids)
@@ -115,6 +124,9 @@ class SceneQADataset(Dataset):
                  "questions": [[q for q, _, _ in self.qas[i]] for i in idx],
                  "answers": [[a for _, a, _ in self.qas[i]] for i in idx]}
         batch.update({k: v[ix] for k, v in self.dense.items()})
+        if self.referents:  # [questions in the batch, slots, 3] in the packed order (scene by scene)
+            batch["referent_xyz"] = torch.cat([self.referents[i][0] for i in idx])
+            batch["referent_mask"] = torch.cat([self.referents[i][1] for i in idx])
         return batch
 
     def examples(self, limit: int | None = None) -> list[VQAExample]:
@@ -139,7 +151,7 @@ class VLMPretrainModule(L.LightningModule):
     def __init__(self, backbone, lr: float = 1e-3, weight_decay: float = 0.01, warmup_steps: int = 100,
                  max_steps: int = 3000, min_lr_ratio: float = 0.05, loss_weighting: str = "token",
                  vision_lr_scale: float = 1.0, patch_loss_weight: float = 0.0, tower_steps: int = 0,
-                 geometry_loss_weight: float = 1.0):
+                 geometry_loss_weight: float = 1.0, referent_loss_weight: float = 0.0):
         super().__init__()
         if not vision_lr_scale > 0:
             raise ValueError(f"pretrain.vision_lr_scale must be > 0, got {vision_lr_scale}")
@@ -149,7 +161,18 @@ class VLMPretrainModule(L.LightningModule):
             raise ValueError(f"pretrain.tower_steps={tower_steps} must be in [0, max_steps={max_steps})")
         if tower_steps and not patch_loss_weight > 0:
             raise ValueError("pretrain.tower_steps > 0 trains the towers on the dense targets alone: set pretrain.patch_loss_weight > 0")
+        if not referent_loss_weight >= 0:
+            raise ValueError(f"pretrain.referent_loss_weight must be >= 0, got {referent_loss_weight}")
         self.patch_loss_weight, self.geometry_loss_weight = patch_loss_weight, geometry_loss_weight
+        self.referent_loss_weight = referent_loss_weight
+        if referent_loss_weight > 0:
+            # where the things a question names are, read from the LM's state at the answer (not exported):
+            # the answer words only say "left" for a comparison, these say where both things are, so the
+            # LM's attention learns to fetch a named object's position (its tokens carry it: the dense
+            # geometry term) instead of a guess. Trains at the LM's lr (not a VISION_SIDE prefix).
+            from anchoralign.data.vqa_patches import REFERENT_DIMS, REFERENT_SLOTS
+
+            self.referent_head = nn.Linear(backbone.hidden_size, REFERENT_SLOTS * len(REFERENT_DIMS))
         self.tower_steps = int(tower_steps)
         if patch_loss_weight > 0:
             # read-outs of the projected patches (the LM's vision inputs); not exported
@@ -178,9 +201,22 @@ class VLMPretrainModule(L.LightningModule):
     def _losses(self, batch, weighting: str, answer: bool = True):
         """(answer loss or None, {dense term: (loss, accuracy or None)}); the towers run once for both."""
         patches = self.backbone.embed_images(batch["images"])
-        loss = (self.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"],
-                                                 weighting=weighting, patches=patches) if answer else None)
-        terms = {}
+        loss, terms = None, {}
+        if answer and self.referent_loss_weight > 0:
+            if "referent_xyz" not in batch:
+                raise ValueError("pretrain.referent_loss_weight > 0 needs the dense targets (pretrain.patch_loss_weight > 0)")
+            loss, states, question = self.backbone.packed_answer_loss(
+                batch["images"], batch["questions"], batch["answers"], weighting=weighting, patches=patches,
+                return_states=True)
+            # every state that predicts an answer token: "front left" needs the mug's y at "front" too
+            mask = batch["referent_mask"][question]
+            if bool(mask.any()):
+                pred = self.referent_head(states).reshape(len(question), *batch["referent_xyz"].shape[1:])[mask]
+                terms["referent"] = (self.referent_loss_weight
+                                     * F.smooth_l1_loss(pred, batch["referent_xyz"][question][mask], beta=0.1), None)
+        elif answer:
+            loss = self.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"],
+                                                    weighting=weighting, patches=patches)
         if self.patch_loss_weight > 0:
             if "patch_kind" not in batch:
                 raise ValueError("pretrain.patch_loss_weight > 0 needs a corpus with segmentation (format version >= 3)")
@@ -207,13 +243,15 @@ class VLMPretrainModule(L.LightningModule):
 
     def _log_step(self, prefix: str, batch, answer, terms) -> torch.Tensor:
         n = sum(len(q) for q in batch["questions"])
-        dense = sum((loss for loss, _ in terms.values()), torch.zeros((), device=self.device))
-        total = self.patch_loss_weight * dense + (answer if answer is not None else 0.0)
+        zero = torch.zeros((), device=self.device)
+        dense = sum((loss for name, (loss, _) in terms.items() if name != "referent"), zero)
+        # the referent term carries its own weight (referent_loss_weight); the dense ones share patch_loss_weight
+        total = self.patch_loss_weight * dense + terms.get("referent", (zero, None))[0] + (answer if answer is not None else 0.0)
         self.log(f"{prefix}/loss", total, prog_bar=True, batch_size=n)
         if answer is not None:
             self.log(f"{prefix}/answer_loss", answer, batch_size=n)
         for name, (loss, acc) in terms.items():
-            self.log(f"{prefix}/patch_{name}_loss", loss, batch_size=n)
+            self.log(f"{prefix}/referent_loss" if name == "referent" else f"{prefix}/patch_{name}_loss", loss, batch_size=n)
             if acc is not None:
                 self.log(f"{prefix}/patch_{name}_acc", acc, batch_size=n, prog_bar=prefix == "val")
         if prefix == "train":
@@ -331,7 +369,8 @@ def run_pretrain(cfg) -> dict:
                                loss_weighting=str(pc.get("loss_weighting", "token")),
                                vision_lr_scale=float(pc.get("vision_lr_scale", 1.0)), patch_loss_weight=patch_w,
                                tower_steps=int(pc.get("tower_steps", 0)),
-                               geometry_loss_weight=float(pc.get("geometry_loss_weight", 1.0)))
+                               geometry_loss_weight=float(pc.get("geometry_loss_weight", 1.0)),
+                               referent_loss_weight=float(pc.get("referent_loss_weight", 0.0)))
     module.val_examples = val.examples(int(pc.get("val_generate_items", 256)))
     g = torch.Generator().manual_seed(seed)
     train_dl = DataLoader(train, batch_size=int(pc.scenes_per_batch), shuffle=True, drop_last=True, generator=g,

@@ -415,8 +415,8 @@ class PrismaticBackbone(VLMBackbone):
 
     def packed_answer_loss(
         self, images: torch.Tensor, questions: Sequence[Sequence[str]], answers: Sequence[Sequence[str]],
-        weighting: str = "token", patches: torch.Tensor | None = None,
-    ) -> torch.Tensor:
+        weighting: str = "token", patches: torch.Tensor | None = None, return_states: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """`answer_loss` for many questions per image set, computed in one sequence per image set.
 
         Each sequence holds the shared prefix [tok0][patches] once, then every question+answer
@@ -426,6 +426,10 @@ class PrismaticBackbone(VLMBackbone):
         `weighting="question"` averages per question first, so a long caption counts as much as a
         one-word answer (with "token", captions carry most of the loss). `patches` is
         `embed_images(images)` when the caller has it already (pretraining's dense vision loss).
+        `return_states=True` returns (loss, states, question): the final hidden state [T, d] at every
+        position that predicts an answer token (its last prompt token, then each answer token but the
+        end), and which question [T] it belongs to, questions numbered in order, image set by image set
+        (pretraining's referent loss reads these).
         """
         if weighting not in ("token", "question"):
             raise ValueError(f"weighting must be 'token' or 'question', got {weighting!r}")
@@ -439,6 +443,8 @@ class PrismaticBackbone(VLMBackbone):
         flat_ids, seq_rows, seq_cols = [], [], []
         seg_ids, positions, lengths = [], [], []
         tgt_rows, tgt_from, tgt_ids, tgt_w = [], [], [], []
+        tgt_question: list[int] = []  # which question (numbered over all image sets) each target is of
+        n_before = 0  # questions in the image sets before this one
         tok0 = []
         for s in range(s_n):
             if len(questions[s]) != len(answers[s]) or not questions[s]:
@@ -460,9 +466,11 @@ class PrismaticBackbone(VLMBackbone):
                     tgt_from.append(start + j - 1)
                     tgt_ids.append(body[j])
                     tgt_w.append(1.0 / len(t))
+                    tgt_question.append(n_before + k)
                 ids += body
                 seg += [k] * len(body)
                 pos += list(range(nv + 1, nv + 1 + len(body)))
+            n_before += len(questions[s])
             flat_ids += ids
             seq_rows += [s] * len(ids)
             seq_cols += list(range(1 + nv, 1 + nv + len(ids)))
@@ -495,12 +503,17 @@ class PrismaticBackbone(VLMBackbone):
         mask = torch.zeros(s_n, 1, length, length, dtype=seq.dtype, device=dev)
         mask.masked_fill_(~allowed[:, None], torch.finfo(seq.dtype).min)
         _, final = self._decode(seq, mask, pos_t)
-        logits = self.lm_head(final[torch.tensor(tgt_rows, device=dev), torch.tensor(tgt_from, device=dev)]).float()
+        states = final[torch.tensor(tgt_rows, device=dev), torch.tensor(tgt_from, device=dev)]
+        logits = self.lm_head(states).float()
         if weighting == "token":
-            return F.cross_entropy(logits, torch.tensor(tgt_ids, device=dev))
-        ce = F.cross_entropy(logits, torch.tensor(tgt_ids, device=dev), reduction="none")
-        w = torch.tensor(tgt_w, device=dev)
-        return (ce * w).sum() / w.sum()
+            loss = F.cross_entropy(logits, torch.tensor(tgt_ids, device=dev))
+        else:
+            ce = F.cross_entropy(logits, torch.tensor(tgt_ids, device=dev), reduction="none")
+            w = torch.tensor(tgt_w, device=dev)
+            loss = (ce * w).sum() / w.sum()
+        if not return_states:
+            return loss
+        return loss, states, torch.tensor(tgt_question, device=dev)
 
     @torch.no_grad()
     def generate_packed(
