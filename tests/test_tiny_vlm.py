@@ -282,6 +282,20 @@ def test_referent_loss_reads_the_answer_state_and_teaches_where_the_named_things
     tgt = batch["referent_xyz"][batch["referent_mask"]]
     mean_guess = float(torch.nn.functional.smooth_l1_loss(tgt.mean(0).expand_as(tgt), tgt, beta=0.1))
     assert float(terms["referent"][0].detach()) < 0.8 * mean_guess  # beats the best constant: it reads the input
+    first = VLMPretrainModule(build_tiny_vlm(seed=0), patch_loss_weight=1.0, referent_loss_weight=1.0,
+                              referent_positions="first")
+    first.load_state_dict(m.state_dict())
+    with torch.no_grad():
+        _, t_first = first._losses(batch, "question")
+        _, states, question = first.backbone.packed_answer_loss(batch["images"], batch["questions"], batch["answers"],
+                                                                return_states=True)
+        one_each = torch.cat([torch.ones(1, dtype=torch.bool), question[1:] != question[:-1]])  # each question's first
+        pred = first.referent_head(states[one_each]).reshape(n_q, 2, 3)
+        mask = batch["referent_mask"]
+        expect = torch.nn.functional.smooth_l1_loss(pred[mask], batch["referent_xyz"][mask], beta=0.1)
+    assert float(t_first["referent"][0]) == pytest.approx(float(expect), rel=1e-5)
+    with pytest.raises(ValueError, match="referent_positions must be 'all' or 'first'"):
+        VLMPretrainModule(build_tiny_vlm(seed=0), referent_positions="last")
     with pytest.raises(ValueError, match="referent_loss_weight must be >= 0"):
         VLMPretrainModule(build_tiny_vlm(seed=0), referent_loss_weight=-1.0)
     no_dense = {k: v for k, v in batch.items() if not k.startswith("referent_")}

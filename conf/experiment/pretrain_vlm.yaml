@@ -49,7 +49,9 @@ pretrain:
   patch_loss_weight: 1.0        # dense per-patch colour / kind / 3-D position targets on the projected patches
   geometry_loss_weight: 1.0     # the 3-D position + height term's weight inside the dense loss
   referent_loss_weight: 1.0     # the LM's state at each answer regresses where the things its question names are
-                                # (1,000 steps on from the previous asset: 77.7 % held out with it, 72.8 % without)
+                                # (1,000 steps on from the previous asset: 77.5 % held out with it, 72.8 % without)
+  referent_positions: all       # all: every position that predicts an answer token; first: each question's first
+                                # (77.7 %: "where" 82 against 68 %, "exist" 80 against 99 %; experiments/README.md)
   tower_steps: 3000             # stage 1: the dense targets alone (the LM does not run; ~4 steps/s)
   loss_weighting: question      # per-question mean: a caption weighs as much as a one-word answer
   weight_decay: 0.01

@@ -151,7 +151,8 @@ class VLMPretrainModule(L.LightningModule):
     def __init__(self, backbone, lr: float = 1e-3, weight_decay: float = 0.01, warmup_steps: int = 100,
                  max_steps: int = 3000, min_lr_ratio: float = 0.05, loss_weighting: str = "token",
                  vision_lr_scale: float = 1.0, patch_loss_weight: float = 0.0, tower_steps: int = 0,
-                 geometry_loss_weight: float = 1.0, referent_loss_weight: float = 0.0):
+                 geometry_loss_weight: float = 1.0, referent_loss_weight: float = 0.0,
+                 referent_positions: str = "all"):
         super().__init__()
         if not vision_lr_scale > 0:
             raise ValueError(f"pretrain.vision_lr_scale must be > 0, got {vision_lr_scale}")
@@ -164,7 +165,9 @@ class VLMPretrainModule(L.LightningModule):
         if not referent_loss_weight >= 0:
             raise ValueError(f"pretrain.referent_loss_weight must be >= 0, got {referent_loss_weight}")
         self.patch_loss_weight, self.geometry_loss_weight = patch_loss_weight, geometry_loss_weight
-        self.referent_loss_weight = referent_loss_weight
+        if referent_positions not in ("all", "first"):
+            raise ValueError(f"pretrain.referent_positions must be 'all' or 'first', got {referent_positions!r}")
+        self.referent_loss_weight, self.referent_positions = referent_loss_weight, referent_positions
         if referent_loss_weight > 0:
             # where the things a question names are, read from the LM's state at the answer (not exported):
             # the answer words only say "left" for a comparison, these say where both things are, so the
@@ -208,8 +211,11 @@ class VLMPretrainModule(L.LightningModule):
             loss, states, question = self.backbone.packed_answer_loss(
                 batch["images"], batch["questions"], batch["answers"], weighting=weighting, patches=patches,
                 return_states=True)
-            # every state that predicts an answer token: "front left" needs the mug's y at "front" too
+            # every state that predicts an answer token ("all": "front left" needs the mug's y at "front"
+            # too), or each question's first one ("first")
             mask = batch["referent_mask"][question]
+            if self.referent_positions == "first":
+                mask = mask & torch.cat([question.new_ones(1, dtype=torch.bool), question[1:] != question[:-1]])[:, None]
             if bool(mask.any()):
                 pred = self.referent_head(states).reshape(len(question), *batch["referent_xyz"].shape[1:])[mask]
                 terms["referent"] = (self.referent_loss_weight
@@ -370,7 +376,8 @@ def run_pretrain(cfg) -> dict:
                                vision_lr_scale=float(pc.get("vision_lr_scale", 1.0)), patch_loss_weight=patch_w,
                                tower_steps=int(pc.get("tower_steps", 0)),
                                geometry_loss_weight=float(pc.get("geometry_loss_weight", 1.0)),
-                               referent_loss_weight=float(pc.get("referent_loss_weight", 0.0)))
+                               referent_loss_weight=float(pc.get("referent_loss_weight", 0.0)),
+                               referent_positions=str(pc.get("referent_positions", "all")))
     module.val_examples = val.examples(int(pc.get("val_generate_items", 256)))
     g = torch.Generator().manual_seed(seed)
     train_dl = DataLoader(train, batch_size=int(pc.scenes_per_batch), shuffle=True, drop_last=True, generator=g,
