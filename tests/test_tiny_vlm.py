@@ -295,9 +295,11 @@ def test_referent_loss_reads_the_answer_state_and_teaches_where_the_named_things
         expect = torch.nn.functional.smooth_l1_loss(pred[mask], batch["referent_xyz"][mask], beta=0.1)
     assert float(t_first["referent"][0]) == pytest.approx(float(expect), rel=1e-5)
     with pytest.raises(ValueError, match="referent_positions must be 'all' or 'first'"):
-        VLMPretrainModule(build_tiny_vlm(seed=0), referent_positions="last")
+        VLMPretrainModule(build_tiny_vlm(seed=0), patch_loss_weight=1.0, referent_positions="last")
     with pytest.raises(ValueError, match="referent_loss_weight must be >= 0"):
         VLMPretrainModule(build_tiny_vlm(seed=0), referent_loss_weight=-1.0)
+    with pytest.raises(ValueError, match="set pretrain.patch_loss_weight > 0"):
+        VLMPretrainModule(build_tiny_vlm(seed=0), referent_loss_weight=1.0)
     no_dense = {k: v for k, v in batch.items() if not k.startswith("referent_")}
     with pytest.raises(ValueError, match="needs the dense targets"):
         m._losses(no_dense, "question")

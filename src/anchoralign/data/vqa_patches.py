@@ -169,18 +169,17 @@ def question_referents(question: str, qtype: str, scene: dict) -> tuple[np.ndarr
     if qtype in ("count", "exist", "caption", "word"):
         return out, mask
     words = question.replace("?", " ").replace(".", " ").replace(":", " ").split()
-    names: list[tuple[int, str]] = []
+    things: list[str] = []  # "red mug", "mug", "red", "plate", "gripper", in order of mention
     k = 0
     while k < len(words):
         w = words[k]
         if w in COLOURS and k + 1 < len(words) and words[k + 1] in SHAPES:
-            names.append((k, f"{w} {words[k + 1]}"))
+            things.append(f"{w} {words[k + 1]}")
             k += 2
             continue
         if w in SHAPES or w in COLOURS or w in ("plate", "gripper"):
-            names.append((k, w))
+            things.append(w)
         k += 1
-    things = [n for _, n in names]
     if qtype in _TASK_QTYPES:
         things = [t for t in things if t not in ("plate", "gripper")][:1] + ["gripper"]
     for slot, thing in enumerate(things[:REFERENT_SLOTS]):

@@ -164,6 +164,9 @@ class VLMPretrainModule(L.LightningModule):
             raise ValueError("pretrain.tower_steps > 0 trains the towers on the dense targets alone: set pretrain.patch_loss_weight > 0")
         if not referent_loss_weight >= 0:
             raise ValueError(f"pretrain.referent_loss_weight must be >= 0, got {referent_loss_weight}")
+        if referent_loss_weight > 0 and not patch_loss_weight > 0:
+            raise ValueError("pretrain.referent_loss_weight > 0 reads the corpus's labels with the dense targets: "
+                             "set pretrain.patch_loss_weight > 0 (or referent_loss_weight=0)")
         self.patch_loss_weight, self.geometry_loss_weight = patch_loss_weight, geometry_loss_weight
         if referent_positions not in ("all", "first"):
             raise ValueError(f"pretrain.referent_positions must be 'all' or 'first', got {referent_positions!r}")
@@ -202,7 +205,7 @@ class VLMPretrainModule(L.LightningModule):
         return self.global_step < self.tower_steps
 
     def _losses(self, batch, weighting: str, answer: bool = True):
-        """(answer loss or None, {dense term: (loss, accuracy or None)}); the towers run once for both."""
+        """(answer loss or None, {dense or referent term: (loss, accuracy or None)}); the towers run once for all."""
         patches = self.backbone.embed_images(batch["images"])
         loss, terms = None, {}
         if answer and self.referent_loss_weight > 0:
