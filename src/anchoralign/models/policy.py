@@ -322,11 +322,6 @@ def build_policy(cfg) -> VLAPolicy:
     from hydra.utils import instantiate
 
     backbone = instantiate(cfg.backbone)
-    # The modules made below (head, queries, locator) draw their initial weights after a reseed, so that
-    # they start the same whatever the backbone drew: LoRA's A matrices consume the generator, the frozen
-    # arm's backbone does not, and without this the frozen and LoRA arms began from different heads
-    # (their locators 1.79 vs 1.26 cm held out on the same scenes).
-    torch.manual_seed(int(cfg.get("seed", 0)))
     head = instantiate(cfg.action_head)
     return VLAPolicy(backbone, head, **dict(cfg.get("policy") or {}))
 
