@@ -87,11 +87,14 @@ class SceneQADataset(Dataset):
         self.dense: dict[str, torch.Tensor] = {}
         self.referents: list[tuple[torch.Tensor, torch.Tensor]] = []
         if patch_grid:
-            from anchoralign.data.vqa_patches import object_patch_weights, patch_geometry, patch_targets
+            from anchoralign.data.vqa_patches import object_patch_weights, patch_geometry, patch_targets, question_referents
 
             cols: dict[str, list[np.ndarray]] = {k: [] for k in DENSE_KEYS}
-            for sid in self.scene_ids:
+            for sid, qas in zip(self.scene_ids, self.qas):
                 seg, scene = corpus.segmentation(sid), corpus.scene(sid)
+                # per question, where the things it names are (the referent loss); ragged over scenes
+                pts, masks = zip(*(question_referents(q, t, scene) for q, _, t in qas))
+                self.referents.append((torch.from_numpy(np.stack(pts)), torch.from_numpy(np.stack(masks))))
                 # per camera, in DENSE_KEYS order: the per-patch targets, then the per-object ones
                 per_cam = [(*patch_targets(seg[c], scene, patch_grid), *patch_geometry(seg[c], scene, patch_grid),
                             *object_patch_weights(seg[c], scene, patch_grid)) for c in CAMERAS]
@@ -99,14 +102,6 @@ class SceneQADataset(Dataset):
                     parts = [t[k] for t in per_cam]  # patches concatenate over cameras; objects stack per camera
                     cols[key].append(np.concatenate(parts) if key.startswith("patch_") else np.stack(parts))
             self.dense = {k: torch.from_numpy(np.stack(v)) for k, v in cols.items()}
-            # per question, where the things it names are (the referent loss); ragged over scenes
-            from anchoralign.data.vqa_patches import question_referents
-
-            self.referents = []
-            for sid, qas in zip(self.scene_ids, self.qas):
-                scene = corpus.scene(sid)
-                pts, masks = zip(*(question_referents(q, t, scene) for q, _, t in qas))
-                self.referents.append((torch.from_numpy(np.stack(pts)), torch.from_numpy(np.stack(masks))))
 
     def __len__(self) -> int:
         return len(self.scene_ids)
