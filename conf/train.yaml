@@ -26,6 +26,12 @@ defaults:
 
 task: policy              # policy | pretrain_vlm (+experiment=pretrain_vlm) | cnn_policy (+experiment=cnn_baseline)
 seed: 0
+# The seed of everything the head warm-up reads and draws: the policy's new modules (head, queries,
+# locator), the train/val split (data.split_seed) and the warm-up's scenes and batches
+# (callbacks.head_warmup.seed). The run's seed unless set. A grid that fixes it shares one warm-up
+# across its seeds (conf/sweep/paper.yaml); the seed then varies finetuning alone (LoRA's A, batch
+# order, augmentation).
+warmup_seed: ${seed}
 ckpt_path: null           # a .ckpt to resume from, or `last`
 auto_resume: true         # resume <run dir>/checkpoints/last.ckpt when it exists (requeued jobs)
 eval_at_end: true         # roll out on eval.benchmark after training (skipped when the data names none); false skips it

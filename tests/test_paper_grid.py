@@ -54,6 +54,8 @@ def test_paper_sweep_is_every_arm_times_three_seeds_and_each_arm_composes() -> N
         assert cfg.tags == [arm] and cfg.skip_if_done is True and cfg.eval_at_end is False
         assert cfg.hydra.sweep.dir.endswith("outputs/paper/grid")
         assert cfg.hydra.runtime.choices.experiment == arm  # the job's subdir <arm>/seed<k>
+        # one warm-up for every seed: its seed, the split and the warm-up's draws fixed; shuffling follows the seed
+        assert (cfg.warmup_seed, cfg.data.split_seed, cfg.callbacks.head_warmup.seed, cfg.data.seed) == (0, 0, 0, 2)
         RunPlan(benchmarks=dict(cfg.after_train.paper.benchmarks),
                 analyses=OmegaConf.to_container(cfg.after_train.paper.analyses),
                 alignment_benchmark=cfg.after_train.paper.alignment_benchmark)
@@ -118,7 +120,7 @@ def test_approx_and_threshold_claims() -> None:
 
 # ----------------------------------------------------------------------------- hand-made grid
 def _job(root: Path, arm: str, seed: int, pro: float, plus: float, vqa: tuple[float, float], cka: list[float],
-         align: float | None, train_s: float = 100.0) -> None:
+         align: float | None, train_s: float = 100.0, warmup: str | None = "store/ab12") -> None:
     d = root / arm / f"seed{seed}"
     (d / ".hydra").mkdir(parents=True)
     (d / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"+experiment={arm}", f"seed={seed}", "+sweep=paper"]))
@@ -130,6 +132,8 @@ def _job(root: Path, arm: str, seed: int, pro: float, plus: float, vqa: tuple[fl
                                  "per_layer": {f"L{i:02d}": v for i, v in enumerate(cka, 1)}},
                          "wall_s": {"eval/tabletop_pro": 10.0},
                          "rollouts": {"tabletop_pro": {"episodes": 20, "env_steps": 4000}}}}
+    if warmup is not None:
+        metrics["head_warmup"] = {"store_entry": warmup, "val_loss_action_after": 0.1}
     if align is not None:
         metrics["paper"]["rollout_alignment"] = {"benchmark": "tabletop_pro", "alignment_mean": align,
                                                  "success": pro, "pearson_r": 0.3}
@@ -148,7 +152,8 @@ def grid(tmp_path: Path) -> Path:
     for s, (pro, plus) in enumerate([(0.7, 0.9), (0.8, 0.9), (0.9, 0.9)]):
         _job(tmp_path, "anchor_align", s, pro, plus, (0.5, 0.4), [0.95, 0.9], align=0.8)
     for s, (pro, plus) in enumerate([(0.5, 0.5), (0.6, 0.6), (0.7, 0.7)]):
-        _job(tmp_path, "bc_baseline", s, pro, plus, (0.5, 0.05), [0.6, 0.3], align=0.15, train_s=80.0)
+        _job(tmp_path, "bc_baseline", s, pro, plus, (0.5, 0.05), [0.6, 0.3], align=0.15, train_s=80.0,
+             warmup=f"/elsewhere/store/{'cd34' if s == 2 else 'ab12'}")  # the same entry by its name, wherever the store
     # one unfinished run (no metrics.json): reported as missing, not counted
     d = tmp_path / "anchor_only" / "seed0" / ".hydra"
     d.mkdir(parents=True)
@@ -184,6 +189,10 @@ def test_report_on_hand_made_grid(grid: Path, tmp_path: Path) -> None:
     assert "full 80.0 ± 10.0 (n=3) vs BC 60.0 ± 10.0 (n=3) | **not shown** (d = +20.0 pp, S = 20.0 pp) |" in md
     assert "| BC 10.0 ± 0.0 (n=3) vs 50 | **holds** (d = +40.0 pp, S = 0.0 pp) |" in md  # retention 0.1 < 0.5
     assert md.rstrip().splitlines()[-1].startswith("| full costs less per step than co-training + KI")  # ends with the claims
+    # which warm-up each run came from: 5 runs share one, BC's seed 2 had its own
+    assert data["warmups"]["entries"] == {"ab12": ["anchor_align/seed0", "anchor_align/seed1", "anchor_align/seed2",
+                                                   "bc_baseline/seed0", "bc_baseline/seed1"], "cd34": ["bc_baseline/seed2"]}
+    assert "6 of 6 runs came from 2 head warm-up(s)" in md and "| `cd34` | bc_baseline/seed2 |" in md
     assert data["vqa_curves"]["bc_baseline"]["step"] == [0, 50]
     assert data["vqa_curves"]["bc_baseline"]["mean"] == pytest.approx([0.5, 0.05])
     assert set(figs) >= {"success_per_suite", "vqa_retention", "cka_per_layer", "alignment_vs_success", "cost_per_arm"}

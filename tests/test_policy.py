@@ -94,6 +94,31 @@ def test_finetune_arms():
                   finetune="frozen").predict_actions(*[batch().images, batch().instructions, batch().proprio])
 
 
+def test_frozen_and_lora_arms_start_from_the_same_new_modules():
+    """LoRA's A matrices draw from the generator and the frozen arm's backbone does not; the policy's
+    own modules (queries, head, locator) are drawn after a reseed, so both arms start from the same ones."""
+    cfg = {**CONFIG, "seed": 3, "policy": {**CONFIG["policy"], "locator": {"token_layer": 0, "width": 16}}}
+    frozen = {**cfg, "backbone": {**CONFIG["backbone"], "lora": {"enabled": False}},
+              "policy": {**cfg["policy"], "finetune": "frozen"}}
+    a, b = build_policy(OmegaConf.create(cfg)), build_policy(OmegaConf.create(frozen))
+    own = [n for n, _ in a.named_parameters() if not n.startswith("backbone.")]
+    assert any(n.startswith("locator") for n in own) and any(n.startswith("action_head.") for n in own)
+    pa, pb = dict(a.named_parameters()), dict(b.named_parameters())
+    for n in own:
+        torch.testing.assert_close(pa[n], pb[n], rtol=0, atol=0, msg=n)
+    head = next(n for n in own if n.startswith("action_head."))
+    assert not torch.equal(dict(build_policy(OmegaConf.create({**cfg, "seed": 4})).named_parameters())[head], pa[head])
+    # warmup_seed draws them, when set; the global generator goes on from where the backbone left it
+    fixed = build_policy(OmegaConf.create({**cfg, "seed": 4, "warmup_seed": 3}))
+    torch.testing.assert_close(dict(fixed.named_parameters())[head], pa[head], rtol=0, atol=0)
+    torch.manual_seed(11)
+    build_policy(OmegaConf.create({**cfg, "seed": 4, "warmup_seed": 3}))
+    after = torch.rand(3)
+    torch.manual_seed(11)
+    instantiate_backbone_only = build_policy(OmegaConf.create({**cfg, "seed": 4, "warmup_seed": 5}))  # other head draws
+    assert instantiate_backbone_only is not None and torch.equal(torch.rand(3), after)
+
+
 def _check_rollout(rp, policy, ns):
     assert isinstance(rp, RolloutPolicy)
     obs = Obs()

@@ -65,12 +65,29 @@ def test_the_key_follows_what_the_warmup_reads_and_nothing_else(dataset, tmp_pat
     # a policy flag that changes the forward pass without a weight
     flag = composed(small(dataset, tmp_path, ["policy.use_proprio=false"]))
     assert key_of(flag, *built(flag)) != k
-    # the data: the split (another seed)
-    split = composed(small(dataset, tmp_path, ["data.seed=5"]))
+    # the data: the split (another split seed), not the shuffling seed (which only finetuning's batches follow)
+    split = composed(small(dataset, tmp_path, ["data.split_seed=5"]))
     assert key_of(split, *built(split)) != k
-    # the frozen arm builds no LoRA: its own entry
+    shuffled = composed(small(dataset, tmp_path, ["data.seed=5"]))
+    assert key_of(shuffled, *built(shuffled)) == k
+    # LoRA whose B is zero adds nothing: the frozen arm (no adapters) shares the LoRA arms' warm-up, and so
+    # does another run seed whose warm-up seed is the same (its LoRA A differs)
     frozen = composed(small(dataset, tmp_path, ["+experiment=frozen_backbone"]))
-    assert key_of(frozen, *built(frozen)) != k
+    fp, fdm = built(frozen)
+    assert not any(".lora_" in n for n in fp.state_dict()) and key_of(frozen, fp, fdm) == k
+    other = composed(small(dataset, tmp_path, ["seed=7", "warmup_seed=0"]))
+    torch.manual_seed(7)  # as the run seeds everything before it builds the policy
+    op, odm = built(other)
+    torch.manual_seed(0)
+    a_of = lambda pol: next(t for n, t in pol.backbone.state_dict().items() if "lora_A" in n)  # noqa: E731
+    assert not torch.equal(a_of(op), a_of(built(cfg)[0])) and key_of(other, op, odm) == k
+    # ... but not a warm-up of another seed, nor LoRA that acts (a B that is not zero)
+    reseeded = composed(small(dataset, tmp_path, ["warmup_seed=1"]))
+    assert key_of(reseeded, *built(reseeded)) != k
+    policy, dm = built(cfg)
+    with torch.no_grad():
+        next(t for n, t in policy.backbone.named_parameters() if "lora_B" in n).add_(1e-3)
+    assert key_of(cfg, policy, dm) != k
 
 
 def test_an_entry_round_trips_and_a_damaged_one_is_recomputed(dataset, tmp_path, caplog):
@@ -152,3 +169,36 @@ def test_the_time_line_splits_the_train_stage():
                     "finetuning and the rest 50 s")
     assert warmup_time_line({"store_load_s": 2.0, "cache_s": 20}, 30) == "warm-up loaded from the store in 2 s, finetuning 28 s"
     assert warmup_time_line({}, 5) == ""
+
+
+def test_a_warmup_another_process_is_computing_is_waited_for_not_recomputed(dataset, tmp_path):
+    """Two copies of a grid command: the second waits for the first's entry; a dead holder's hold is taken."""
+    import socket
+    import subprocess
+    import sys
+    import threading
+
+    from anchoralign.training import holds
+
+    cfg = composed(small(dataset, tmp_path))
+    a, dm = built(cfg)
+    store = WarmStartStore(tmp_path / "store")
+    parts = warm_start_key(a, dm, {"steps": 1}, None)
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock = store.root / f".{parts['key']}.computing"
+        store.root.mkdir(parents=True)
+        lock.write_text(json.dumps({"host": socket.gethostname(), "pid": holder.pid,
+                                    "start": holds._start_ticks(holder.pid)}))
+        threading.Timer(0.3, lambda: store.save(parts, a, {"val_loss_action_after": 0.5}, None)).start()
+        hit = store.hold_or_wait(parts["key"], built(cfg, shift=0.5)[0], poll_s=0.05)
+        assert hit is not None and hit.result == {"val_loss_action_after": 0.5}
+        other = {**parts, "key": "f" * 24}
+        (store.root / f".{other['key']}.computing").write_text(lock.read_text())
+    finally:
+        holder.kill()
+        holder.wait()
+    assert store.hold_or_wait(other["key"], a, poll_s=0.05) is None  # its holder died: this process computes it
+    assert holds.read(store.root / f".{other['key']}.computing")["pid"] == holds.me()["pid"]
+    store.release(other["key"])
+    assert not (store.root / f".{other['key']}.computing").exists()

@@ -41,7 +41,7 @@ head_warmup:                    # LP-FT: the new action head first trains on cac
   # "frame stride")
   frame_stride: 1
   cache_batch_size: 32          # frames per backbone pass while caching
-  seed: ${oc.select:seed,0}
+  seed: ${oc.select:warmup_seed,${oc.select:seed,0}}  # conf/train.yaml: warmup_seed
   # the policy's target locator (policy.locator): rendered scenes, ~28 ms each to render + ~22 ms to
   # cache here; its held-out error is logged as warmup/locator_heldout_*_cm
   locator_scenes: 3000

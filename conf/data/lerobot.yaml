@@ -26,7 +26,8 @@ batch_size: 32
 num_workers: 2
 val_num_workers: 1
 val_fraction: 0.05
-seed: ${oc.select:seed,0}  # follows the run's seed (split and shuffling)
+seed: ${oc.select:seed,0}  # follows the run's seed (shuffling)
+split_seed: ${oc.select:warmup_seed,${oc.select:seed,0}}  # the train/val split: the warm-up reads it (train.yaml)
 image_size: 64             # resize to the backbone's input size
 norm_stats: compute
 augment:

@@ -17,7 +17,8 @@ batch_size: 16             # a LoRA step with the anchor's teacher: ~1 s at 16 o
 num_workers: 2             # 2 cores: two persistent workers decode + augment
 val_num_workers: 1
 val_fraction: 0.1          # split by episode, seeded
-seed: ${oc.select:seed,0}  # follows the run's seed (split and shuffling)
+seed: ${oc.select:seed,0}  # follows the run's seed (shuffling)
+split_seed: ${oc.select:warmup_seed,${oc.select:seed,0}}  # the train/val split: the warm-up reads it (train.yaml)
 image_size: null           # null keeps the dataset's (128 as collected)
 norm_stats: compute        # compute | stats_json | PATH to a NormStats JSON
 augment:                   # VLA-Adapter's, less its random crop; train split only. `data.augment=null` disables.

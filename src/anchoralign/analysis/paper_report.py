@@ -288,6 +288,30 @@ def _train_cost_markdown(path: str | Path) -> str:
     return "\n".join(lines)
 
 
+def warmups(root: Path, arms: Sequence[ArmStats]) -> dict[str, Any]:
+    """Which head warm-up each run started from (metrics.json `head_warmup.store_entry`, the warm-start
+    store's entry): runs that share one differ only in finetuning, so their spread leaves the warm-up out."""
+    runs = {job: Path(str(e)).name for a in arms for job, m in _job_metrics(root, a)
+            if (e := (m.get("head_warmup") or {}).get("store_entry"))}
+    shared: dict[str, list[str]] = {}
+    for job, entry in runs.items():
+        shared.setdefault(entry, []).append(job)
+    return {"runs": runs, "entries": {e: sorted(jobs) for e, jobs in sorted(shared.items())}}
+
+
+def _warmup_markdown(w: dict[str, Any], n_runs: int) -> str:
+    entries = w["entries"]
+    if not entries:
+        return ("No run names its head warm-up (no warm-start store, or none warmed up): each run's spread "
+                "includes its own warm-up.")
+    lines = [f"{len(w['runs'])} of {n_runs} runs came from {len(entries)} head warm-up(s). Runs that share a warm-up "
+             "start finetuning from the same head, so their spread over seeds is finetuning's alone (LoRA's A, batch "
+             "order, augmentation), not the head's initial draw (`warmup_seed`, conf/train.yaml).", "",
+             "| warm-up (store entry) | runs |", "|---|---|"]
+    lines += [f"| `{e}` | {', '.join(jobs)} |" for e, jobs in entries.items()]
+    return "\n".join(lines)
+
+
 # ----------------------------------------------------------------------------- the report
 def build_report(dir: str | Path, claims: Sequence[Claim] = PAPER_CLAIMS, train_cost: str | Path | None = None,
                  title: str | None = None) -> tuple[str, dict[str, Any], dict[str, Any]]:
@@ -300,6 +324,7 @@ def build_report(dir: str | Path, claims: Sequence[Claim] = PAPER_CLAIMS, train_
     curves = vqa_curves(root, arms)
     points = alignment_points(root, arms)
     wall = wall_times(root, arms)
+    warm = warmups(root, arms)
     seeds = sorted({s for a in arms for s in a.seeds})
     md = [f"# {title or 'Results of the paper grid'}", "",
           f"Multirun: `{root}`; {sum(len(a.jobs) for a in arms)} finished runs in {len(arms)} arms, seeds "
@@ -337,6 +362,7 @@ def build_report(dir: str | Path, claims: Sequence[Claim] = PAPER_CLAIMS, train_
     if train_cost:
         md += [_train_cost_markdown(train_cost), ""]
     md += ["## Wall time", "", _wall_markdown(wall), ""]
+    md += ["## Head warm-ups", "", _warmup_markdown(warm, sum(len(a.jobs) for a in arms)), ""]
     md += ["## Sources", "", "| arm | seeds | job directories |", "|---|---|---|"]
     md += [f"| {_label(a.arm)} | {', '.join(a.seeds)} | {', '.join(a.jobs)} |" for a in arms]
     md += ["", "## Claims", "",
@@ -369,7 +395,7 @@ def build_report(dir: str | Path, claims: Sequence[Claim] = PAPER_CLAIMS, train_
     figs = {k: v for k, v in figs.items() if v is not None}
     md.insert(4, "Figures: " + ", ".join(f"`{k}.png`" for k in figs) + ".\n")
     data = {"dir": str(root), "aggregate": agg.to_dict(), "vqa_curves": curves, "alignment_points": points,
-            "wall": wall, "claims": [{"claim": v.claim.text, "metric": v.claim.metric, "a": v.claim.a,
+            "wall": wall, "warmups": warm, "claims": [{"claim": v.claim.text, "metric": v.claim.metric, "a": v.claim.a,
                                       "b": v.claim.b, "kind": v.claim.kind, "threshold": v.claim.threshold,
                                       "paper": v.claim.paper, "verdict": v.verdict, "diff": v.diff,
                                       "spread": v.spread, "reason": v.reason} for v in verdicts]}

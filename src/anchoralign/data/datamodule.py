@@ -78,7 +78,9 @@ class AnchorAlignDataModule(pl.LightningDataModule):
         batch_size: per-device batch size.
         num_workers: train loader workers (2 suits a 2-core laptop); ``val_num_workers`` for val.
         val_fraction: fraction of episodes held out for validation (split by episode, seeded).
-        seed: split and shuffling seed.
+        seed: shuffling seed (and the split's, unless `split_seed`).
+        split_seed: the train/val split's seed; None = `seed`. The head warm-up reads the split, so a grid
+            that shares one warm-up across its seeds fixes it (conf/train.yaml: warmup_seed).
         augment: an `ImageAugment`, a mapping of its kwargs, or ``None`` (no augmentation).
             Applied to the train split only.
         image_size: resize frames to this size if the dataset's differ (``None`` keeps them).
@@ -103,6 +105,7 @@ class AnchorAlignDataModule(pl.LightningDataModule):
         val_num_workers: int = 1,
         val_fraction: float = 0.1,
         seed: int = 0,
+        split_seed: int | None = None,
         augment: ImageAugment | Mapping[str, Any] | None = None,
         image_size: int | None = None,
         norm_stats: str = "compute",
@@ -125,6 +128,7 @@ class AnchorAlignDataModule(pl.LightningDataModule):
         self.val_num_workers = int(val_num_workers)
         self.val_fraction = float(val_fraction)
         self.seed = int(seed)
+        self.split_seed = self.seed if split_seed is None else int(split_seed)
         if augment is None or isinstance(augment, ImageAugment):
             self.augment = augment
         else:
@@ -188,7 +192,7 @@ class AnchorAlignDataModule(pl.LightningDataModule):
         if self.source is None:
             self.source = self.source_factory(root=self.root)  # validates the dataset eagerly
             self.train_episodes, self.val_episodes = split_episodes(
-                self.source.num_episodes, self.val_fraction, self.seed)
+                self.source.num_episodes, self.val_fraction, self.split_seed)
         if self._norm_stats is None:
             self._norm_stats = self._restored_stats or self._load_norm_stats()
         self._build_datasets()

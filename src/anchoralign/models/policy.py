@@ -322,6 +322,15 @@ def build_policy(cfg) -> VLAPolicy:
     from hydra.utils import instantiate
 
     backbone = instantiate(cfg.backbone)
-    head = instantiate(cfg.action_head)
-    return VLAPolicy(backbone, head, **dict(cfg.get("policy") or {}))
+    # The modules made below (head, queries, locator) draw their initial weights from their own seed,
+    # `warmup_seed` (conf/train.yaml; the run's seed unless set), so that they start the same whatever the
+    # backbone drew: LoRA's A matrices consume the generator, the frozen arm's backbone does not, and
+    # without this the frozen and LoRA arms began from different heads (their locators 1.79 vs 1.26 cm
+    # held out on the same scenes). The global generator is restored after, so what draws from it later
+    # (batch order, augmentation, dropout) still follows the run's seed.
+    seed = cfg.get("warmup_seed")
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(cfg.get("seed", 0) if seed is None else seed))
+        head = instantiate(cfg.action_head)
+        return VLAPolicy(backbone, head, **dict(cfg.get("policy") or {}))
 

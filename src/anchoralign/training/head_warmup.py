@@ -460,6 +460,8 @@ class HeadWarmup(pl.Callback):
             key = warm_start_key(policy, dm, {k: v for k, v in asdict(self.cfg).items() if k != "store"},
                                  getattr(pl_module, "run_config", None))
             hit = store.load(key["key"], policy)
+            if hit is None and trainer.is_global_zero:  # another process may be computing this very warm-up
+                hit = store.hold_or_wait(key["key"], policy)
             if hit is not None:
                 if hit.episode_grounding is not None and hasattr(pl_module, "set_episode_grounding"):
                     pl_module.set_episode_grounding(hit.episode_grounding)
@@ -475,14 +477,18 @@ class HeadWarmup(pl.Callback):
         # The global generators come out as they went in, so finetuning draws the same batches, dropout and
         # augmentation whether the warm-up ran or came from the store (and with or without a warm-up).
         py_state, np_state = random.getstate(), np.random.get_state()
-        with torch.random.fork_rng():
-            self._warm_up(trainer, pl_module, dm, policy, log_fn)
-        random.setstate(py_state)
-        np.random.set_state(np_state)
-        if store is not None and trainer.is_global_zero:
-            path = store.save(key, policy, self.result, getattr(pl_module, "episode_grounding", None))
-            self.result["store_entry"] = str(path)
-            log.info("head warm-up: kept in the warm-start store, %s", path)
+        try:
+            with torch.random.fork_rng():
+                self._warm_up(trainer, pl_module, dm, policy, log_fn)
+            random.setstate(py_state)
+            np.random.set_state(np_state)
+            if store is not None and trainer.is_global_zero:
+                path = store.save(key, policy, self.result, getattr(pl_module, "episode_grounding", None))
+                self.result["store_entry"] = str(path)
+                log.info("head warm-up: kept in the warm-start store, %s", path)
+        finally:
+            if store is not None and trainer.is_global_zero:
+                store.release(key["key"])
         pl_module.train()
 
     def _warm_up(self, trainer, pl_module, dm, policy, log_fn) -> None:

@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from anchoralign.data.normalize import NormStats
 from anchoralign.models.policy import VLAPolicy, build_policy
 from anchoralign.paths import run_dir
+from anchoralign.training import holds
 from anchoralign.training.export import export_policy
 from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
 
@@ -43,6 +44,9 @@ class TrainedRun:
     out_dir: Path
     logger: Any | None  # the run's first logger (TensorBoard by default), or None
     global_step: int
+
+
+HOLD_FILE = ".running"  # in a grid job's directory while a process runs it (training/holds.py)
 
 
 def build_evaluator(cfg: DictConfig) -> Any | None:
@@ -104,13 +108,40 @@ def run_policy(cfg: DictConfig) -> dict[str, Any]:
     t_start = time.perf_counter()
     out_dir = run_dir(cfg, ".").resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    from anchoralign.training.completion import config_digests, finished_metrics
+    from anchoralign.training.completion import finished_metrics
 
+    hold = None
     if cfg.get("skip_if_done", False):  # a grid re-run (sweeps/paper.yaml): finished jobs are not redone
         done = finished_metrics(out_dir, cfg)
         if done is not None:
             log.info("%s already holds a finished run of this config (metrics.json); skipping it", out_dir)
             return done
+        if _global_rank() == 0:  # another copy of the grid command runs this job now: leave it to that one
+            hold = out_dir / HOLD_FILE
+            holder = holds.acquire(hold)
+            if holder is not None:
+                log.info("%s is being run by %s; skipping it (that process finishes it)", out_dir, holds.describe(holder))
+                return {"held_by": holder}
+    try:
+        return _train_and_evaluate(cfg, out_dir, t_start)
+    finally:
+        if hold is not None:
+            holds.release(hold)
+
+
+def _global_rank() -> int:
+    """This process's rank in a multi-process job before Lightning has set one up (0 when alone)."""
+    import os
+
+    for var in ("RANK", "SLURM_PROCID", "LOCAL_RANK"):
+        if os.environ.get(var, "").isdigit():
+            return int(os.environ[var])
+    return 0
+
+
+def _train_and_evaluate(cfg: DictConfig, out_dir: Path, t_start: float) -> dict[str, Any]:
+    from anchoralign.training.completion import config_digests
+
     if cfg.get("num_threads"):
         torch.set_num_threads(int(cfg.num_threads))
     pl.seed_everything(int(cfg.get("seed", 0)), workers=True)

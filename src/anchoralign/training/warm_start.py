@@ -10,10 +10,17 @@ loads the warmed modules and the locator's per-episode answers instead of recomp
 A hit must be the computation this run would have done, so the key (`warm_start_key`) hashes
 everything the warm-up reads:
 
-- the policy's state when the warm-up starts: the backbone (with LoRA's A; B is zero), the action
-  queries, the initial weights of every module the warm-up trains, the proprio bounds buffer;
+- the policy's state when the warm-up starts: the backbone, the action queries, the initial weights of
+  every module the warm-up trains, the proprio bounds buffer;
 - the `backbone`, `action_head` and `policy` config subtrees (flags that change the forward pass
   without changing a weight) and the warm-up's own config;
+- LoRA only where it acts. Adapters whose B matrices are all zero (as peft makes them) add exactly zero
+  to every layer, and the warm-up reads the backbone frozen: the backbone is then hashed as the model
+  without adapters (their tensors left out, peft's `.base_layer` names mapped back), and `backbone.lora`
+  and `policy.finetune`, which only decide what trains after the warm-up, are left out of the config.
+  So the frozen arm, the LoRA arms and the full-finetuning arm of a seed share one warm-up (their heads
+  are drawn alike: models/policy.build_policy), and so do grid seeds that differ only in LoRA's A
+  (`warmup_seed` fixed: conf/train.yaml);
 - the data: the train and val episodes (their instructions, actions and states), the normalisation,
   the files under the dataset root (relative path and size; images are not read), the rollout view's
   crop, image size, cameras and the world the locator's scenes come from;
@@ -88,15 +95,30 @@ def package_digest() -> str:
     return h.hexdigest()
 
 
+def lora_is_inert(policy) -> bool:
+    """True when every LoRA B matrix of the backbone is zero (or there is no LoRA): the adapters add nothing."""
+    bs = [t for n, t in policy.backbone.state_dict().items() if "lora_B" in n]
+    return all(not bool(t.any()) for t in bs)
+
+
 def policy_digest(policy) -> str:
     """sha256 over the tensors the warm-up reads or trains (module doc), by name. The backbone's bytes are
     hashed whole (key and load took 0.1 s with the tiny VLM here); sha256 runs at roughly 0.5-1 GB/s a core, so a few
-    seconds for Qwen2.5-0.5B, against a warm-up of many minutes."""
+    seconds for Qwen2.5-0.5B, against a warm-up of many minutes. Inert LoRA is hashed as no LoRA (module doc)."""
     h = hashlib.sha256()
     read = ("backbone.", "action_queries", "proprio_xy_bounds", *(f"{n}." for n in warmed_modules(policy)))
-    for name, t in sorted(policy.state_dict().items()):
-        if name.startswith(read) or name in read:
-            _update_tensor(h, name, t)
+    inert = lora_is_inert(policy)
+    items = []
+    for name, t in policy.state_dict().items():
+        if not (name.startswith(read) or name in read):
+            continue
+        if inert and name.startswith("backbone."):
+            if ".lora_" in name:
+                continue
+            name = name.replace(".base_layer.", ".")
+        items.append((name, t))
+    for name, t in sorted(items, key=lambda x: x[0]):
+        _update_tensor(h, name, t)
     return h.hexdigest()
 
 
@@ -129,6 +151,10 @@ def data_digest(datamodule) -> str:
 def warm_start_key(policy, datamodule, warmup_config: Mapping[str, Any], run_config: Mapping[str, Any] | None) -> dict[str, str]:
     """The key's parts (hex digests) and `key`, their joint digest (module doc)."""
     subtrees = {k: (run_config or {}).get(k) for k in CONFIG_KEYS}
+    if lora_is_inert(policy):  # what trains after the warm-up does not change it (module doc)
+        drop = {"backbone": "lora", "policy": "finetune"}
+        subtrees = {k: ({kk: vv for kk, vv in v.items() if kk != drop.get(k)} if isinstance(v, Mapping) else v)
+                    for k, v in subtrees.items()}
     parts = {
         "format": FORMAT,
         "package": package_digest(),
@@ -183,6 +209,35 @@ class WarmStartStore:
                         "Delete the folder if this repeats.", d, e)
             return None
         return WarmStart(d, dict(meta.get("result") or {}), grounding)
+
+    def hold_or_wait(self, key: str, policy, poll_s: float = 15.0) -> WarmStart | None:
+        """After a miss: take the hold on computing `key` and return None (compute it now, then `release`),
+        or, while a live process on this machine holds it (another copy of a grid command), wait for its
+        entry and return that (training/holds.py)."""
+        from anchoralign.training import holds
+
+        lock, told = self.root / f".{key}.computing", False
+        while True:
+            holder = holds.acquire(lock)
+            if holder is None:
+                hit = self.load(key, policy)  # made between this process's miss and its hold
+                if hit is not None:
+                    holds.release(lock)
+                return hit
+            if not told:
+                log.info("warm-start store: %s is computing entry %s; waiting for it (checked every %.0f s)",
+                         holds.describe(holder), key, poll_s)
+                told = True
+            time.sleep(poll_s)
+            hit = self.load(key, policy)
+            if hit is not None:
+                return hit
+
+    def release(self, key: str) -> None:
+        """Drop this process's hold on computing `key` (hold_or_wait)."""
+        from anchoralign.training import holds
+
+        holds.release(self.root / f".{key}.computing")
 
     def save(self, key_parts: Mapping[str, str], policy, result: Mapping[str, Any],
              episode_grounding: torch.Tensor | None) -> Path:

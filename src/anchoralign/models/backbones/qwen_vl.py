@@ -102,8 +102,9 @@ class QwenVLBackbone(VLMBackbone):
             vision_end_token_id=ids[VISION_END], tie_word_embeddings=True, bos_token_id=None,
             eos_token_id=tok.convert_tokens_to_ids("<|im_end|>"), pad_token_id=tok.pad_token_id,
         )
-        torch.manual_seed(seed)
-        return cls(Qwen2_5_VLForConditionalGeneration(cfg), tok, ip, num_cameras=num_cameras)
+        with torch.random.fork_rng(devices=[]):  # its own seed; the run's generator goes on untouched
+            torch.manual_seed(seed)
+            return cls(Qwen2_5_VLForConditionalGeneration(cfg), tok, ip, num_cameras=num_cameras)
 
     # --- interface bits -----------------------------------------------------------------
     @property

@@ -64,10 +64,12 @@ def build_tiny_vlm(seed: int = 0, num_cameras: int = 2, tokenizer=None, patch_si
     with projector_merge=2 keeps the 64 LM tokens per image of the default and gives the towers
     4x finer patches (benchmarks/tower_shapes.py)."""
     tokenizer = tokenizer or build_tiny_tokenizer()
-    torch.manual_seed(seed)
     cfg = tiny_config(len(tokenizer), num_cameras=num_cameras, image_size=image_size, patch_size=patch_size,
                       projector_merge=projector_merge, conv_stem=conv_stem, coord_channels=coord_channels)
-    return PrismaticBackbone(cfg, tokenizer)
+    # its own seed, without resetting the run's generator (what draws after it, LoRA's A included, follows the run's seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return PrismaticBackbone(cfg, tokenizer)
 
 
 def tiny_vlm_asset_dir() -> Path:
