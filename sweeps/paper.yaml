@@ -40,7 +40,7 @@ after_train:
       diagnostic: {mode: dataset, language_probe: align_head, axes: [direction], max_episodes: 10}
 hydra:
   sweep:
-    dir: ${paths.log_dir}/paper/${grid_name}
+    dir: outputs/paper/${grid_name}   # under the launch directory (conf/hydra/default.yaml says why not paths.log_dir)
     subdir: ${hydra:runtime.choices.experiment}/seed${seed}
   sweeper:
     params:

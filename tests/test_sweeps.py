@@ -128,3 +128,19 @@ def test_two_arm_two_seed_train_sweep_aggregates(tmp_path: Path, tiny_dataset: P
     assert bc["final/train/loss"].mean == pytest.approx(bc["final/train/loss_action"].mean, rel=1e-6)
     assert "bc_baseline | 2 |" in out.stdout or "bc_baseline (n=2)" in out.stdout
     assert (sweep / "aggregate.md").is_file() and (tmp_path / "agg" / "aggregate.csv").is_file()
+
+
+@pytest.mark.subprocess
+def test_a_multirun_with_the_default_sweep_dir_starts_its_jobs(tmp_path: Path) -> None:
+    """The sweeper resolves hydra.sweep.dir before any job, when ${hydra:runtime.cwd} cannot be: the default
+    dir (conf/hydra/default.yaml) and the paper grid's must not go through it. A bogus task fails in each job."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, str(REPO / "train.py"), "-m", "seed=0,1", "task=bogus"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=300)
+    assert "HydraConfig was not set" not in proc.stderr and "unknown task 'bogus'" in proc.stderr
+    (sweep,) = (tmp_path / "outputs" / "bogus" / "multiruns").iterdir()
+    assert (sweep / "multirun.yaml").is_file() and (sweep / "0" / ".hydra" / "overrides.yaml").is_file()
+    cfg = _compose(["+sweep=paper"])
+    assert cfg.hydra.sweep.dir == "outputs/paper/grid"  # no interpolation left for the sweeper to resolve
