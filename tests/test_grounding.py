@@ -59,6 +59,38 @@ def test_locator_learns_to_point_and_holds_on_unseen_layouts():
     assert locator_errors_cm(locate(policy, fresh), y2)["target_xy_cm"] < 3.5
 
 
+def test_locator_restarts_keep_the_fit_with_the_lowest_held_out_error(monkeypatch):
+    """`locator_restarts`: the first fit starts from the locator as it is, the others from new draws with their
+    own batch order; the fit with the lowest held-out target error is the one kept; the generator is untouched."""
+    import anchoralign.training.head_warmup as hw
+
+    scenes, y = synthetic_scenes(40, seed=0)
+    policy = _Policy()
+    first = {k: v.clone() for k, v in policy.locator.state_dict().items()}
+    starts, seeds, errors = [], [], iter([5.0, 1.0, 3.0])
+
+    def fake_fit(policy_, loc, params, scenes_, targets, n_fit, cfg, log_fn, progress, offsets):
+        starts.append({k: v.clone() for k, v in loc.state_dict().items()})
+        seeds.append(cfg.seed)
+        with torch.no_grad():
+            loc.key.bias.fill_(float(len(starts)))  # "trained": each fit leaves its mark
+        return {"target_xy_cm": next(errors), "plate_xy_cm": 0.0, "loss": 0.0}
+
+    monkeypatch.setattr(hw, "_fit_locator", fake_fit)
+    torch.manual_seed(3)
+    state = torch.get_rng_state()
+    res = fit_locator(policy, scenes, y, HeadWarmupConfig(steps=1, seed=2, locator_restarts=3), progress=False)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert res["target_xy_cm"] == 1.0 and res["restart"] == 1.0
+    assert float(policy.locator.key.bias[0]) == 2.0  # the second fit's weights
+    assert all(torch.equal(starts[0][k], first[k]) for k in first)  # the first fit: the weights as built
+    assert not torch.equal(starts[1]["key.weight"], first["key.weight"])  # the others: new draws
+    assert not torch.equal(starts[1]["key.weight"], starts[2]["key.weight"])
+    assert seeds == [2, 2001, 2002]
+    with pytest.raises(ValueError, match="locator_restarts must be >= 1"):
+        HeadWarmupConfig(locator_restarts=0)
+
+
 def test_locator_units_and_layer_checks():
     pred = torch.tensor([[0.1, 0.2, 0.05, -0.1, 0.0]]) * GROUNDING_SCALE
     truth = torch.tensor([[0.1, 0.23, 0.06, -0.1, 0.04]])

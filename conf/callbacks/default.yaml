@@ -50,6 +50,10 @@ head_warmup:                    # LP-FT: the new action head first trains on cac
   locator_batch_size: 64
   locator_lr: 1.0e-3
   locator_robot_noise: [0.02, 0.15]   # joint noise range (rad): wider than the episodes' 0.02, for the wrist view
+  # fits from 3 initial draws, the lowest held-out target error kept: on the same 3,000 scenes one draw of three
+  # pointed at the wrong object (11.7 cm held out, the others 1.23 cm), and a run whose locator ended at 3.1 cm
+  # succeeded 48/100 (experiments/README.md, "locator_seeds"); each extra fit ~2 min here
+  locator_restarts: 3
   # the wrist refinement's scenes (policy.locator.refine_camera only): the gripper placed by inverse
   # kinematics above the target, within hover_radius (m), its heading turned up to hover_yaw_range (rad).
   # 6,000 scenes on a 6 cm disc: held-out offset 0.96 cm, and 82/100, 83/100, 85/100 at benchmark seeds

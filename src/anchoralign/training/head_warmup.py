@@ -39,7 +39,7 @@ from __future__ import annotations
 import logging
 import random
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import lightning.pytorch as pl
 import numpy as np
@@ -74,6 +74,10 @@ class HeadWarmupConfig:
     locator_batch_size: int = 64
     locator_lr: float = 1.0e-3
     locator_robot_noise: tuple[float, float] = (0.02, 0.15)
+    # fits of the target locator from as many initial draws, the one with the lowest held-out target error
+    # kept: some draws point at the wrong object (11.7 cm held out where two others gave 1.23 on the same
+    # scenes; experiments/README.md, "locator_seeds")
+    locator_restarts: int = 1
     # the wrist refinement's scenes (only for policy.locator.refine_camera): the gripper placed above the
     # target within `hover_radius` (m) at the refinement's heights, its heading turned up to `hover_yaw_range`
     hover_scenes: int = 6000
@@ -85,6 +89,8 @@ class HeadWarmupConfig:
     store: str | None = None
 
     def __post_init__(self):
+        if int(self.locator_restarts) < 1:
+            raise ValueError(f"head_warmup.locator_restarts must be >= 1 (fits of the locator), got {self.locator_restarts}")
         if int(self.steps) < 0 or int(self.batch_size) < 1 or int(self.cache_batch_size) < 1:
             raise ValueError(f"head_warmup: steps must be >= 0 and batch sizes >= 1, got steps={self.steps}, "
                              f"batch_size={self.batch_size}, cache_batch_size={self.cache_batch_size}")
@@ -242,7 +248,10 @@ def fit_locator(policy, scenes: CachedContexts, targets_m: torch.Tensor, cfg: He
                 progress: bool = True, offsets: bool = False) -> dict[str, float]:
     """Train `policy.locator` (or, `offsets`, `policy.offset_locator` on gripper-relative targets, for
     `hover_steps`) on cached rendered scenes (targets in world metres); the last tenth is held out.
-    Returns the held-out errors in cm (models.grounding.locator_errors_cm / offset_errors_cm) and the final loss."""
+    Returns the held-out errors in cm (models.grounding.locator_errors_cm / offset_errors_cm) and the final loss.
+    The target locator is fitted `locator_restarts` times, the first from its weights as they are, the
+    others from new draws (`redraw`) with their own batch order, and the fit with the lowest held-out
+    target error is kept (`restart`: which; its held-out figure is then a selected one)."""
     n = len(scenes)
     n_fit = n - max(1, n // 10) if n >= 2 else n
     loc = policy.offset_locator if offsets else policy.locator
@@ -250,10 +259,36 @@ def fit_locator(policy, scenes: CachedContexts, targets_m: torch.Tensor, cfg: He
     for p in params:
         p.requires_grad_(True)
     try:
-        return _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, progress, offsets)
+        best, best_state, fits = None, None, 1 if offsets else int(cfg.locator_restarts)
+        for r in range(fits):
+            if r:
+                redraw(loc, seed=1000 * int(cfg.seed) + r)
+            res = _fit_locator(policy, loc, params, scenes, targets_m, n_fit,
+                               cfg if r == 0 else replace(cfg, seed=1000 * int(cfg.seed) + r),
+                               log_fn if r == 0 else None, progress, offsets)
+            if fits > 1:
+                log.info("locator fit %d of %d: held-out target %.2f cm", r + 1, fits, res["target_xy_cm"])
+            if best is None or res["target_xy_cm"] < best["target_xy_cm"]:
+                best, best_state = {**res, "restart": float(r)}, {k: v.clone() for k, v in loc.state_dict().items()}
+        loc.load_state_dict(best_state)
+        return best if not offsets else {k: v for k, v in best.items() if k != "restart"}
     finally:
         for p in params:
             p.requires_grad_(False)
+
+
+def redraw(module: nn.Module, seed: int) -> None:
+    """New initial weights for `module` from `seed`, drawn as its layers draw them (`reset_parameters`);
+    its own parameters (the locator's token_xy) start at zero, as when it is built. The global generator
+    comes out as it went in."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        for m in module.modules():
+            if m is not module and callable(getattr(m, "reset_parameters", None)):
+                m.reset_parameters()
+    with torch.no_grad():
+        for p in module.parameters(recurse=False):
+            p.zero_()
 
 
 def _fit_locator(policy, loc, params, scenes, targets_m, n_fit, cfg, log_fn, progress, offsets) -> dict[str, float]:
@@ -533,9 +568,10 @@ class HeadWarmup(pl.Callback):
                "locator_train_s": round(time.perf_counter() - t0 - t_cache, 1),
                **{f"locator_heldout_{k}": v for k, v in res.items()}}
         log_fn({f"warmup/locator_heldout_{k}": v for k, v in res.items() if k != "loss"}, int(self.cfg.locator_steps))
-        log.info("locator warm-up: %d scenes rendered + cached in %.0f s, %d steps in %.0f s; held-out target %.2f cm, "
-                 "plate %.2f cm", len(scenes), t_cache, self.cfg.locator_steps, out["locator_train_s"],
-                 res["target_xy_cm"], res["plate_xy_cm"])
+        log.info("locator warm-up: %d scenes rendered + cached in %.0f s, %d x %d steps in %.0f s; held-out target "
+                 "%.2f cm, plate %.2f cm (fit %d kept)", len(scenes), t_cache, self.cfg.locator_restarts,
+                 self.cfg.locator_steps, out["locator_train_s"], res["target_xy_cm"], res["plate_xy_cm"],
+                 int(res.get("restart", 0)) + 1)
         if getattr(policy, "refines_locator", False) and self.cfg.hover_scenes:
             out.update(self._warm_offset_locator(policy, dm, log_fn, progress))
         return out
