@@ -99,11 +99,6 @@ def test_val_is_not_augmented_train_is(ds):
 
 @pytest.mark.subprocess
 def test_workers_are_seeded_and_decode_after_fork(ds):
-    # From the same generator state whatever ran before: in the full suite, after f577a1a changed what earlier
-    # tests draw, a worker of this test hung after fork (4 of 4 full runs); it passed alone and with other
-    # states. The cause is not found yet; this pins the state the test passes from (see the session note).
-    torch.manual_seed(0)
-    np.random.seed(0)
     root, _ = ds
     runs = []
     for _ in range(2):
