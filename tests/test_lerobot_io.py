@@ -179,6 +179,56 @@ def test_source_survives_fork_pickle(av1_ds):
     assert np.array_equal(clone.frame_images(1, 2)["front"], src.frame_images(1, 2)["front"])
 
 
+_GC_AFTER_FORK = """
+import gc, sys
+import av
+import torch
+from torch.utils.data import DataLoader, Dataset
+import anchoralign.data.lerobot.reader  # noqa: F401  (what any worker over our sources imports)
+
+class Collects(Dataset):  # a worker whose first GC pass meets the parent's garbage
+    def __len__(self):
+        return 2
+    def __getitem__(self, i):
+        gc.collect()
+        return torch.tensor(i)
+
+gc.disable()  # the cycle stays uncollected in the parent until the fork (chance, in a busy process)
+c = av.open(sys.argv[1])
+frame = next(iter(c.decode(video=0)))
+frame.to_ndarray(format="rgb24", threads=1)  # a reformatter: FFmpeg slice threads, in the parent only
+cycle = [c]
+cycle.append(cycle)
+del c, frame, cycle  # unreachable: only the cyclic GC frees it, in whichever process runs it first
+loader = DataLoader(Collects(), batch_size=1, num_workers=1, multiprocessing_context="fork")
+print(sorted(int(b) for b in loader))
+"""
+
+
+@pytest.mark.subprocess
+def test_a_forked_worker_never_frees_decoders_the_parent_left_as_garbage(av1_ds):
+    """The full suite once hung here: a worker's GC freed an inherited container and joined FFmpeg
+    threads that only the parent has. The worker must finish; without the fork hook it never does."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    root, _ = av1_ds
+    video = root / "videos/observation.images.front/chunk-000/file-000.mp4"
+    # its own session, so that a hung worker is killed with it rather than left behind
+    p = subprocess.Popen([sys.executable, "-c", _GC_AFTER_FORK, str(video)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = p.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.communicate()
+        pytest.fail("the DataLoader worker hung freeing a PyAV object it inherited through fork")
+    assert p.returncode == 0, err[-2000:]
+    assert out.strip() == "[0, 1]"
+
+
 def test_image_dtype_features_in_parquet(tmp_path):
     """`image` features (PNG bytes in the data parquet, as HuggingFaceVLA/libero) decode losslessly."""
     import io

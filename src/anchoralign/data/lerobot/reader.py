@@ -14,6 +14,7 @@ decoded once per worker); otherwise each frame is decoded by a seek (g=2 keeps t
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 from collections import OrderedDict
@@ -67,6 +68,17 @@ def _vectors(col: pa.ChunkedArray, dim: int, path: Path, name: str) -> np.ndarra
 
 # Decoder handles inherited from a parent process (see LeRobotSource._ensure_process).
 _INHERITED_HANDLES: list[dict] = []
+
+# A forked DataLoader worker must never free a PyAV object it inherited: freeing a decoder or a
+# reformatter joins FFmpeg threads that exist only in the parent, and the worker hangs for good.
+# Dropping references is handled above; the cyclic GC is the other way in. A parent's unreachable
+# cycle that holds a container (garbage not yet collected when the worker forks) is collected in
+# the child on its first GC pass, whatever that pass was triggered by: the hang then depends on
+# the allocation history of the whole parent process (the full test suite hung in an augmentation
+# op this way, never the test alone). Freezing everything the child inherited moves it out of the
+# collector's reach; the child's own objects are collected as usual, and the parent's garbage is
+# the parent's to free (CPython's documented pattern for fork without exec, gc.freeze).
+os.register_at_fork(after_in_child=gc.freeze)
 
 
 @dataclass
