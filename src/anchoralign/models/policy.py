@@ -41,6 +41,7 @@ from anchoralign.models.grounding import (
     instruction_code,
 )
 from anchoralign.models.heads.base import ActionHead, HeadContext, HeadLoss
+from anchoralign.models.seeding import own_seed
 
 FINETUNE_MODES = ("lora", "full", "frozen")
 RAW_FEATURES = ("vision", "vision_text")
@@ -329,8 +330,7 @@ def build_policy(cfg) -> VLAPolicy:
     # held out on the same scenes). The global generator is restored after, so what draws from it later
     # (batch order, augmentation, dropout) still follows the run's seed.
     seed = cfg.get("warmup_seed")
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(cfg.get("seed", 0) if seed is None else seed))
+    with own_seed(int(cfg.get("seed", 0) if seed is None else seed)):
         head = instantiate(cfg.action_head)
         return VLAPolicy(backbone, head, **dict(cfg.get("policy") or {}))
 

@@ -49,6 +49,7 @@ from torch.utils.data import DataLoader
 
 from anchoralign.data.schema import collate
 from anchoralign.models.heads.base import HeadContext
+from anchoralign.models.seeding import own_seed
 from anchoralign.training.module import OptimConfig, lr_schedule
 
 log = logging.getLogger(__name__)
@@ -261,17 +262,19 @@ def fit_locator(policy, scenes: CachedContexts, targets_m: torch.Tensor, cfg: He
     try:
         best, best_state, fits = None, None, 1 if offsets else int(cfg.locator_restarts)
         for r in range(fits):
-            if r:
-                redraw(loc, seed=1000 * int(cfg.seed) + r)
-            res = _fit_locator(policy, loc, params, scenes, targets_m, n_fit,
-                               cfg if r == 0 else replace(cfg, seed=1000 * int(cfg.seed) + r),
+            fit_cfg = cfg
+            if r:  # a new draw, and its own batch order
+                fit_cfg = replace(cfg, seed=1000 * int(cfg.seed) + r)
+                redraw(loc, seed=fit_cfg.seed)
+            res = _fit_locator(policy, loc, params, scenes, targets_m, n_fit, fit_cfg,
                                log_fn if r == 0 else None, progress, offsets)
             if fits > 1:
                 log.info("locator fit %d of %d: held-out target %.2f cm", r + 1, fits, res["target_xy_cm"])
+                res["restart"] = float(r)
             if best is None or res["target_xy_cm"] < best["target_xy_cm"]:
-                best, best_state = {**res, "restart": float(r)}, {k: v.clone() for k, v in loc.state_dict().items()}
+                best, best_state = res, {k: v.clone() for k, v in loc.state_dict().items()}
         loc.load_state_dict(best_state)
-        return best if not offsets else {k: v for k, v in best.items() if k != "restart"}
+        return best
     finally:
         for p in params:
             p.requires_grad_(False)
@@ -281,8 +284,7 @@ def redraw(module: nn.Module, seed: int) -> None:
     """New initial weights for `module` from `seed`, drawn as its layers draw them (`reset_parameters`);
     its own parameters (the locator's token_xy) start at zero, as when it is built. The global generator
     comes out as it went in."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(seed))
+    with own_seed(seed):
         for m in module.modules():
             if m is not module and callable(getattr(m, "reset_parameters", None)):
                 m.reset_parameters()

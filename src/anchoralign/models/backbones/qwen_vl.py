@@ -23,6 +23,7 @@ from torch import nn
 from transformers import AutoTokenizer, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
+from ..seeding import own_seed
 from .base import BackboneOutput, VLMBackbone, append_embeds, run_decoder
 from .prompting import ACTION_QUESTION
 from .tokenizer import build_word_tokenizer, tiny_vocabulary_words
@@ -102,8 +103,7 @@ class QwenVLBackbone(VLMBackbone):
             vision_end_token_id=ids[VISION_END], tie_word_embeddings=True, bos_token_id=None,
             eos_token_id=tok.convert_tokens_to_ids("<|im_end|>"), pad_token_id=tok.pad_token_id,
         )
-        with torch.random.fork_rng(devices=[]):  # its own seed; the run's generator goes on untouched
-            torch.manual_seed(seed)
+        with own_seed(seed):  # the run's generator goes on untouched
             return cls(Qwen2_5_VLForConditionalGeneration(cfg), tok, ip, num_cameras=num_cameras)
 
     # --- interface bits -----------------------------------------------------------------

@@ -11,8 +11,7 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-import torch
-
+from ..seeding import own_seed
 from .prismatic import PrismaticBackbone, PrismaticConfig
 from .tokenizer import build_tiny_tokenizer
 
@@ -67,8 +66,7 @@ def build_tiny_vlm(seed: int = 0, num_cameras: int = 2, tokenizer=None, patch_si
     cfg = tiny_config(len(tokenizer), num_cameras=num_cameras, image_size=image_size, patch_size=patch_size,
                       projector_merge=projector_merge, conv_stem=conv_stem, coord_channels=coord_channels)
     # its own seed, without resetting the run's generator (what draws after it, LoRA's A included, follows the run's seed)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+    with own_seed(seed):
         return PrismaticBackbone(cfg, tokenizer)
 
 
