@@ -214,3 +214,22 @@ def test_every_format_gives_the_same_batch_schema(ds, tmp_path, conf_dir, monkey
         assert all(isinstance(s, str) and s for s in b.instructions)
         g = b.actions[..., 6]
         assert g.min() >= 0 and g.max() <= 1, name  # every source mapped into our gripper convention
+
+
+def test_analyses_select_the_runs_own_validation_episodes(ds):
+    """CKA, probes and the diagnostic on episodes=val read the episodes the run held out: its split seed and
+    fraction, whatever seed the analysis itself runs with."""
+    from anchoralign.analysis.loading import select_episodes
+
+    root, _ = ds
+    dm = _dm(root, seed=0, split_seed=3)
+    dm.setup("fit")
+    other = split_episodes(dm.source.num_episodes, dm.val_fraction, 0)[1]
+    assert other != dm.val_episodes  # the analysis seed's split would be another one
+    for analysis_seed in (0, 5):
+        assert select_episodes(dm.source, "val", None, analysis_seed, dm) == dm.val_episodes
+        assert select_episodes(dm.source, "train", None, analysis_seed, dm) == dm.train_episodes
+    sub = select_episodes(dm.source, "train", 2, 5, dm)
+    assert len(sub) == 2 and set(sub) <= set(dm.train_episodes)
+    with pytest.raises(ValueError, match="split"):
+        select_episodes(dm.source, "val", None, 0)

@@ -166,7 +166,7 @@ def run(out_dir, ckpt, device: str = "cpu", data=None, seed: int = 0, episodes: 
 
     models = load_models(ckpt, device)
     source, dm = open_source(data_config_for(models, data))
-    eps = select_episodes(source, episodes, max_episodes, seed)
+    eps = select_episodes(source, episodes, max_episodes, seed, dm)
     per_model, curves, scalars = {}, {}, {}
     random_curve, random_res = None, None
     for m in models:

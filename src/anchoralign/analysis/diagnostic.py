@@ -556,7 +556,7 @@ def run(out_dir, ckpt, device: str = "cpu", data=None, seed: int = 0, mode: str 
     scalars: dict[str, float] = {}
     if mode in ("dataset", "both"):
         source, dm = open_source(data_config_for(models, data))
-        eps = select_episodes(source, episodes, max_episodes, seed)
+        eps = select_episodes(source, episodes, max_episodes, seed, dm)
         predictors = ([("ground_truth", GroundTruthPredictor(source, 8, r))] if gt_only else
                       [(m.name, PolicyFramePredictor(m.policy, m.norm_stats, source, language_probe, batch_size,
                                                      dm.image_size, max_new_tokens, device, m.crop_area, questions))

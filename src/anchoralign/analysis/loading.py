@@ -215,15 +215,20 @@ def build_eval_set(source, norm_stats: NormStats, chunk_size: int, episodes: Seq
 
 
 def select_episodes(source, which: str = "all", max_episodes: int | None = None, seed: int = 0,
-                    val_fraction: float = 0.1) -> list[int]:
-    """Episodes for an analysis: all, or the training split's val/train side (same split as the DataModule)."""
+                    datamodule=None) -> list[int]:
+    """Episodes for an analysis: all, or the run's train/val side. The split is the one the run trained on:
+    `datamodule` (open_source's, from the checkpoint's data config) holds its val_fraction and split_seed;
+    the analysis `seed` only draws the `max_episodes` subset."""
     from anchoralign.data.datamodule import split_episodes
 
     n = source.num_episodes
     if which == "all":
         eps = list(range(n))
     elif which in ("val", "train"):
-        tr, va = split_episodes(n, val_fraction, seed)
+        if datamodule is None:
+            raise ValueError("analysis episodes=val|train needs the run's data config (its split); "
+                             "pass the datamodule open_source returned")
+        tr, va = split_episodes(n, datamodule.val_fraction, datamodule.split_seed)
         eps = va if which == "val" else tr
     else:
         raise ValueError(f"analysis episodes must be all | val | train (got '{which}')")

@@ -319,7 +319,7 @@ def run(out_dir, ckpt, device: str = "cpu", data=None, seed: int = 0, episodes: 
 
     models = load_models(ckpt, device)
     source, dm = open_source(data_config_for(models, data))
-    eps = select_episodes(source, episodes, max_episodes, seed)
+    eps = select_episodes(source, episodes, max_episodes, seed, dm)
     results: dict[str, dict] = {}
     for m in models:
         ev = build_eval_set(source, m.norm_stats, m.policy.chunk_size, eps, frames_per_episode, seed, dm.image_size,
