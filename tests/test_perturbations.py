@@ -22,7 +22,8 @@ def envs():
     """Two identical envs stepped through the same history, so any difference is the perturbation."""
     from anchoralign.sim.perturbations.tabletop import make_tabletop_env
 
-    a, b = make_tabletop_env(max_steps=30), make_tabletop_env(max_steps=30)
+    # eager frames: the tests keep observations and compare them after the envs moved on
+    a, b = make_tabletop_env(max_steps=30, lazy_frames=False), make_tabletop_env(max_steps=30, lazy_frames=False)
     yield a, b
     a.close(), b.close()
 

@@ -183,3 +183,33 @@ def test_rollout_errors(policy, tmp_path):
     p.action_head.action_dim = 6
     with pytest.raises(PolicyLoadError, match="6-D actions"):
         VLARolloutPolicy(p, stats())
+
+
+def test_the_runners_diagnose_after_act_chunk_reads_the_same_backbone_pass(policy):
+    """The runner asks act_chunk(obs) and then diagnose(obs) on the same observation: the language
+    reading reuses that pass's pre-action state (one backbone pass, not two) and answers exactly what
+    a fresh pass would; another observation, or a new episode, gets its own pass."""
+    ro = VLARolloutPolicy(policy, stats(), {"image_size": 64})
+    calls = []
+    hook = policy.backbone.register_forward_hook(lambda *a: calls.append(1))
+    try:
+        words = []
+        for seed in range(4):
+            obs = Obs(seed)
+            ro.reset()
+            ro.act_chunk(obs)
+            n = len(calls)
+            words.append(ro.diagnose(obs))
+            assert len(calls) == n, "diagnose(obs) after act_chunk(obs) ran the backbone again"
+            assert ro.diagnose(Obs(seed + 10)) is not None and len(calls) == n + 1  # another obs: a pass of its own
+        fresh = VLARolloutPolicy(policy, stats(), {"image_size": 64})
+        assert words == [fresh.diagnose(Obs(s)) for s in range(4)]
+        assert len(set(words)) > 1  # the four observations are not read alike, so equality above says something
+        obs = Obs(0)
+        ro.act_chunk(obs)
+        ro.reset()  # a new episode forgets the last pass
+        n = len(calls)
+        ro.diagnose(obs)
+        assert len(calls) == n + 1
+    finally:
+        hook.remove()

@@ -92,6 +92,39 @@ def test_bad_action_is_rejected(env):
         env.step([np.nan] * 7)
 
 
+def test_frames_are_rendered_only_when_read_and_only_for_their_own_state(monkeypatch):
+    """A rollout that replans every few steps never reads the observations in between: their frames are
+    not rendered. Read, they show the state the observation was made in; read after the env moved on,
+    they raise instead of showing a later state."""
+    import pickle
+
+    env = TabletopEnv(TabletopConfig(lazy_frames=True))
+    renders = []
+    real = env.render
+    monkeypatch.setattr(env, "render", lambda: renders.append(env.t) or real())
+    obs = env.reset(5)
+    assert set(obs.images) == {"front", "wrist"} and "front" in obs.images and len(obs.images) == 2
+    for _ in range(3):
+        obs, *_ = env.step(np.array([0.5, 0, 0, 0, 0, 0, 0]))
+    assert renders == []  # four observations, none read
+    front = obs.images["front"]
+    assert renders == [3]
+    np.testing.assert_array_equal(front, real()["front"])  # the frame of the state at step 3
+    assert obs.images["wrist"] is obs.images["wrist"] and renders == [3]  # one render serves both cameras
+    moved, *_ = env.step(np.array([0.5, 0, 0, 0, 0, 0, 0]))
+    assert not np.array_equal(moved.images["front"], front)  # the arm moved: a new frame
+    stale, *_ = env.step(np.zeros(7))
+    env.step(np.zeros(7))
+    with pytest.raises(RuntimeError, match="read after the env had stepped"):
+        stale.images["front"]
+    obs, *_ = env.step(np.zeros(7))
+    obs.images["front"] = np.zeros((64, 64, 3), np.uint8)  # a perturbation's edit keeps the other camera's frame
+    assert obs.images["front"].max() == 0 and obs.images["wrist"].std() > 5
+    back = pickle.loads(pickle.dumps(obs.images))
+    assert type(back) is dict and set(back) == {"front", "wrist"} and back["front"].max() == 0
+    env.close()
+
+
 def test_vocabulary_split():
     assert len(set(TRAIN_COLOURS) | set(HELDOUT_COLOURS)) >= 8
     assert {"purple", "pink"} <= set(TRAIN_COLOURS) | set(HELDOUT_COLOURS)

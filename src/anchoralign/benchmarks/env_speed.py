@@ -3,8 +3,11 @@
     python -m anchoralign.benchmarks.env_speed [--steps 150] [--image-size 64] [--renders 100]
 
 Rows: the light robot look (default; collision hulls, no floor reflection) and the full look
-(robosuite's 180k-triangle Panda meshes). Columns: env steps/s with both cameras rendering (the
-scripted expert acting), physics-only ms/step, render ms/frame (one camera), reset ms.
+(robosuite's 180k-triangle Panda meshes). Columns: env steps/s with the scripted expert acting and
+both cameras' frames read at every step (collection) and at every 4th (a rollout that replans every
+4 steps: the frames in between are never rendered, sim/tabletop/env.LazyFrames), physics-only
+ms/step, render ms/frame (one camera), reset ms. The two steps/s columns alternate in blocks of
+episodes within one run, so load on the machine falls on both alike.
 """
 
 from __future__ import annotations
@@ -22,21 +25,27 @@ def measure(light: bool, steps: int, image_size: int, renders: int) -> dict:
     build = time.perf_counter() - t0
     try:
         ex = ScriptedExpert(env)
-        # full env steps (physics + both cameras), expert acting, episodes back to back
-        n, seed, resets, t_reset = 0, 0, 0, 0.0
-        t0 = time.perf_counter()
-        while n < steps:
+        # full env steps (physics + the frames read), expert acting, episodes back to back
+        n = {1: 0, 4: 0}
+        wall = {1: 0.0, 4: 0.0}
+        seed, resets, t_reset = 0, 0, 0.0
+        while min(n.values()) < steps:
+            read_every = 1 if n[1] <= n[4] else 4
             t1 = time.perf_counter()
             obs = env.reset(seed)
             t_reset += time.perf_counter() - t1
             resets += 1
             ex.reset()
-            done = False
-            while not done and n < steps:
+            done, k = False, 0
+            t0 = time.perf_counter()
+            while not done:
+                if k % read_every == 0:
+                    dict(obs.images)
                 obs, _, done, _ = env.step(ex.act(obs))
-                n += 1
+                k += 1
+            wall[read_every] += time.perf_counter() - t0
+            n[read_every] += k
             seed += 1
-        wall = time.perf_counter() - t0 - t_reset
         # renders alone
         env.render()
         t0 = time.perf_counter()
@@ -53,7 +62,8 @@ def measure(light: bool, steps: int, image_size: int, renders: int) -> dict:
         env.close()
     return {
         "look": "light" if light else "full",
-        "steps_per_s": n / wall,
+        "steps_per_s": n[1] / wall[1],
+        "steps_per_s_read4": n[4] / wall[4],
         "physics_ms": phys_ms,
         "render_ms": render_ms,
         "reset_ms": t_reset / resets * 1000,
@@ -69,10 +79,12 @@ def main(argv=None) -> list[dict]:
     a = p.parse_args(argv)
     rows = [measure(light, a.steps, a.image_size, a.renders) for light in (True, False)]
     print(f"tabletop env, {a.image_size}x{a.image_size}, cameras front+wrist, {os.cpu_count()} CPUs")
-    print(f"{'look':<6} {'steps/s':>8} {'physics ms/step':>16} {'render ms/frame':>16} {'reset ms':>9} {'build s':>8}")
+    print(f"{'look':<6} {'steps/s':>8} {'steps/s, read every 4th':>24} {'physics ms/step':>16} {'render ms/frame':>16} "
+          f"{'reset ms':>9} {'build s':>8}")
     for r in rows:
         print(
-            f"{r['look']:<6} {r['steps_per_s']:>8.1f} {r['physics_ms']:>16.2f} {r['render_ms']:>16.2f} "
+            f"{r['look']:<6} {r['steps_per_s']:>8.1f} {r['steps_per_s_read4']:>24.1f} {r['physics_ms']:>16.2f} "
+            f"{r['render_ms']:>16.2f} "
             f"{r['reset_ms']:>9.1f} {r['build_s']:>8.2f}"
         )
     return rows

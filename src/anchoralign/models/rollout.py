@@ -62,6 +62,10 @@ class VLARolloutPolicy:
         # With the wrist refinement (policy.locator.refine_camera) the answer the head acts on moves on from
         # the first one as the wrist camera reads the target near it (models.grounding.refine_answer).
         self.episode_answer: torch.Tensor | None = None
+        # (obs, h_pre) of the last act_chunk: the runner asks diagnose(obs) right after act_chunk(obs) on the
+        # same observation, and the language reading then costs the align head, not a second backbone pass
+        # (measured beside two other jobs, 128 px: act_chunk 40 ms, diagnose 46 ms).
+        self._last_pre: tuple[object, torch.Tensor] | None = None
         # The evaluation labels executed chunks with `normalize_actions` when the policy has it, else on
         # the env actions themselves: offer it only when the labels were trained in normalised space.
         if self.meta.get("label_space", "raw") == "normalized":
@@ -71,6 +75,7 @@ class VLARolloutPolicy:
         """A new episode: every chunk starts from the current observation, and the locator (if the
         policy reads it at the episode's start) reads the next one."""
         self.episode_grounding = self.episode_answer = None
+        self._last_pre = None
 
     def _encode(self, obs):
         images, instr, proprio = self._inputs(obs)
@@ -111,18 +116,13 @@ class VLARolloutPolicy:
     def act_chunk(self, obs) -> np.ndarray:
         if not hasattr(self.policy, "encode"):  # a baseline without a VLM (models/cnn_policy.py): inputs -> chunk
             return self._env_actions(self.policy.predict_actions(*self._inputs(obs))[0])
-        _, ctx, _ = self._encode(obs)
+        _, ctx, h_pre = self._encode(obs)
+        self._last_pre = (obs, h_pre)  # h_pre does not depend on the locator's answer (VLAPolicy.encode)
         return self._env_actions(self.policy.action_head.predict(ctx)[0])
 
-    @torch.no_grad()
     def act_and_diagnose(self, obs) -> tuple[np.ndarray, int | None]:
         """`act_chunk(obs)` and `diagnose(obs)` from one backbone pass (the policy server answers both)."""
-        if self._direction_tokens() is None:
-            return self.act_chunk(obs), None
-        _, ctx, h_pre = self._encode(obs)
-        chunk = self._env_actions(self.policy.action_head.predict(ctx)[0])
-        logits = self.policy.align_head(h_pre, self.policy.backbone.lm_head)[0]
-        return chunk, int(logits[self._dir_tokens.to(logits.device)].argmax())
+        return self.act_chunk(obs), self.diagnose(obs)
 
     def _direction_tokens(self) -> torch.Tensor | None:
         if self._dir_tokens is None and not hasattr(self.policy, "backbone"):  # no language model to ask
@@ -144,8 +144,10 @@ class VLARolloutPolicy:
         W_lm·W_proj·h_pre, as a class id in DIRECTION_WORDS order."""
         if self._direction_tokens() is None:
             return None
-        images, instr, proprio = self._inputs(obs)
-        logits = self.policy.predict_direction(images, instr, proprio)[0]
+        if self._last_pre is not None and self._last_pre[0] is obs:  # the state act_chunk(obs) just computed
+            logits = self.policy.align_head(self._last_pre[1], self.policy.backbone.lm_head)[0]
+        else:
+            logits = self.policy.predict_direction(*self._inputs(obs))[0]
         return int(logits[self._dir_tokens.to(logits.device)].argmax())
 
 

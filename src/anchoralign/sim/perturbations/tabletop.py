@@ -37,6 +37,9 @@ class TabletopEvalConfig:
     n_objects: tuple[int, int] = (3, 4)
     n_plates: int = 1
     max_objects: int = 14  # room for layout/clutter distractors (4 objects + 10 at clutter L5)
+    # frames rendered only when read (TabletopConfig.lazy_frames): the rollout runner reads them only at
+    # the steps where the policy is queried or a video records
+    lazy_frames: bool = True
 
 
 class TabletopEvalEnv:
@@ -54,6 +57,7 @@ class TabletopEvalEnv:
                 max_steps=cfg.max_steps,
                 split=cfg.split,
                 max_objects=max(cfg.max_objects, int(cfg.n_objects[1])),
+                lazy_frames=cfg.lazy_frames,
             )
         )
         self.max_steps = cfg.max_steps

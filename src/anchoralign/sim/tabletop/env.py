@@ -13,6 +13,7 @@ may be open or closed.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, MutableMapping
 from dataclasses import dataclass
 
 import mujoco
@@ -45,6 +46,10 @@ class TabletopConfig:
     cameras: tuple[str, ...] = ("front", "wrist")
     max_objects: int = 8  # object slots in the model (scenes may hold up to this many)
     physics_dt: float = 0.002  # MuJoCo timestep; 1/control_freq must be a multiple of it
+    # True: an observation's frames are rendered when first read (LazyFrames), so a rollout that replans
+    # every few steps skips the frames in between; reading them after the env moved on raises. False
+    # (collection, and code that keeps observations): every step renders its frames.
+    lazy_frames: bool = False
 
     def __post_init__(self):
         self.n_objects = tuple(int(v) for v in self.n_objects)
@@ -64,9 +69,62 @@ class TabletopConfig:
             raise ValueError(f"unknown cameras {bad}; choose from {tuple(CAMERA_NAMES)}")
 
 
+class LazyFrames(MutableMapping):
+    """One observation's camera frames, rendered when first read.
+
+    With `TabletopConfig.lazy_frames` (the benchmark envs'). A policy that executes part of a chunk
+    before asking again (`eval.replan_every: 4`) never looks at the observations in between, and the
+    two renders of each are a third of an env step here (light look, 128 px: ~19 ms physics, ~4-5 ms
+    per camera). The frames show the state the observation was made in, so they must be read before
+    the env steps or resets again: reading them later raises rather than handing back another state's
+    pixels. Pickled, they go as a plain dict.
+    """
+
+    def __init__(self, env: "TabletopEnv", serial: int):
+        self._env: TabletopEnv | None = env
+        self._serial = serial
+        self._keys = tuple(env.camera_names)
+        self._frames: dict[str, np.ndarray] | None = None
+
+    def _load(self) -> dict[str, np.ndarray]:
+        if self._frames is None:
+            if self._env._serial != self._serial:
+                raise RuntimeError("an observation's images were first read after the env had stepped or reset: they "
+                                   "would show a later state. Read obs.images before the next env.step/reset (or "
+                                   "keep a copy: dict(obs.images)).")
+            self._frames, self._env = self._env.render(), None
+        return self._frames
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self:
+            raise KeyError(key)
+        return self._load()[key]
+
+    def __setitem__(self, key: str, value: np.ndarray) -> None:
+        self._load()[key] = value
+
+    def __delitem__(self, key: str) -> None:
+        del self._load()[key]
+
+    def __contains__(self, key: object) -> bool:  # which cameras there are needs no render
+        return key in (self._keys if self._frames is None else self._frames)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(tuple(self._keys if self._frames is None else self._frames))
+
+    def __len__(self) -> int:
+        return len(self._keys if self._frames is None else self._frames)
+
+    def __reduce__(self):
+        return dict, (dict(self._load()),)
+
+    def __repr__(self) -> str:
+        return f"LazyFrames({list(self)}, {'rendered' if self._frames is not None else 'not rendered yet'})"
+
+
 @dataclass
 class Observation:
-    images: dict[str, np.ndarray]  # camera -> uint8 [H, W, 3], upright
+    images: MutableMapping[str, np.ndarray]  # camera -> uint8 [H, W, 3], upright (LazyFrames from TabletopEnv)
     proprio: np.ndarray  # float32 [8]: eef pos (3), eef axis-angle (3), finger qpos (2)
     instruction: str
 
@@ -101,6 +159,7 @@ class TabletopEnv:
         self.scene: SceneSpec | None = None
         self.instruction: str = ""
         self.t = 0
+        self._serial = 0  # counts resets and steps: a LazyFrames made before the last one may not render
         self._rs_obs: dict | None = None
 
     # -- looks -------------------------------------------------------------------------------
@@ -201,7 +260,9 @@ class TabletopEnv:
         ).astype(np.float32)
 
     def _observe(self) -> Observation:
-        return Observation(images=self.render(), proprio=self.proprio(), instruction=self.instruction)
+        self._serial += 1
+        images = LazyFrames(self, self._serial) if self.cfg.lazy_frames else self.render()
+        return Observation(images=images, proprio=self.proprio(), instruction=self.instruction)
 
     # -- state queries (expert, success, perturbation wrappers) ------------------------------
     @property
