@@ -285,3 +285,17 @@ def test_tabletop_progress_tells_a_standing_arm_from_the_expert():
     assert e.success and e.progress["reached"] and e.progress["touched"] and e.progress["lifted"]
     assert not e.progress["wrong_object"] and e.progress["min_target_dist"] < 0.04
     assert not z.success and not z.progress["reached"] and not z.progress["lifted"] and z.progress["min_target_dist"] > 0.05
+
+
+@pytest.mark.slow
+@pytest.mark.mujoco
+def test_rollout_speed_benchmark_rolls_the_same_episodes_both_ways(capsys):
+    """The benchmark's two ways (every frame rendered and a second pass for the language reading, against
+    frames when read and the query's own pass) take the same actions: same steps, success and alignment."""
+    from anchoralign.benchmarks.rollout_speed import WAYS, main
+
+    rows = main(["--episodes", "1"])
+    assert [r["way"] for r in rows] == list(WAYS)
+    assert rows[0]["steps"] == rows[1]["steps"] > 0 and rows[0]["same_outcome"] == 1
+    assert all(r["ms_per_step"] > 0 for r in rows)
+    assert "speed-up" in capsys.readouterr().out
