@@ -100,3 +100,22 @@ def test_aim_noise_hovers_off_target_then_corrects_and_still_succeeds(env):
     assert success, env.scene.instruction
     with pytest.raises(ValueError, match="aim_noise"):
         ScriptedExpert(env, aim_noise=-0.01)
+
+
+def test_an_episode_does_not_depend_on_the_episodes_the_env_ran_before():
+    """Demos are collected by several processes, each running the episodes it is handed in turn: an
+    episode must come out bit-identical whatever ran before it in that env. (A parked slot kept the last
+    scene's object mass, which entered the model statistics that scale the solver's tolerance: episode
+    38's expert actions moved by up to 8e-6 after episode 0 or 5.)"""
+    from anchoralign.data.collect import run_expert_episode
+
+    cfg = TabletopConfig(image_size=32, max_steps=150)
+    first, after = TabletopEnv(cfg), TabletopEnv(cfg)
+    try:
+        ref = run_expert_episode(first, 38, keep_images=False)
+        for prev in (0, 5):
+            run_expert_episode(after, prev, keep_images=False)
+            again = run_expert_episode(after, 38, keep_images=False)
+            assert np.array_equal(again.actions, ref.actions) and np.array_equal(again.states, ref.states), prev
+    finally:
+        first.close(), after.close()

@@ -111,6 +111,11 @@ class SlotBank:
         self._pos0 = {g: model.geom_pos[g].copy() for g in all_ids}
         self._rbound0 = {g: float(model.geom_rbound[g]) for g in all_ids}
         self._aabb0 = {g: model.geom_aabb[g].copy() for g in all_ids}
+        # the compiled inertial properties, restored on a parked slot: left at the last scene's object, they
+        # entered mj_setConst's model statistics (mean inertia, which scales the solver's tolerance), so an
+        # episode's physics depended on the scenes the env had run before (up to 8e-6 in the expert's actions)
+        self._inertial0 = {b: (float(model.body_mass[b]), model.body_inertia[b].copy(), model.body_ipos[b].copy(),
+                               model.body_iquat[b].copy()) for b in self.body}
         self.plate_body = [model.body(f"plate{j}").id for j in range(n_plates)]
         self.plate_geom = [model.geom(f"plate{j}_geom").id for j in range(n_plates)]
         self.active_shape: list[str | None] = [None] * n_slots
@@ -148,6 +153,7 @@ class SlotBank:
             if obj is None:
                 self.active_shape[i] = None
                 m.body_gravcomp[b] = 1.0
+                m.body_mass[b], m.body_inertia[b], m.body_ipos[b], m.body_iquat[b] = self._inertial0[b]
                 data.qpos[qa : qa + 7] = (0.3 * i, 0.0, 0.2, 1.0, 0.0, 0.0, 0.0)  # parked under the table
                 continue
             self.active_shape[i] = obj.shape
@@ -174,7 +180,9 @@ class SlotBank:
                 m.body_pos[b] = (0.3 * j, 0.0, -0.5)
                 m.geom_group[g] = HIDDEN_GROUP
                 m.geom_contype[g] = m.geom_conaffinity[g] = 0
-        # masses changed: refresh the derived constants (invweight0 sets contact softness)
+        # masses changed: refresh the derived constants (invweight0 sets contact softness), from a scratch
+        # state that no earlier call left anything in
+        mujoco.mj_resetData(m, self._scratch)
         mujoco.mj_setConst(m, self._scratch)
 
     def object_pos(self, data: mujoco.MjData, i: int) -> np.ndarray:
