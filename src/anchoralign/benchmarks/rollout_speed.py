@@ -107,9 +107,10 @@ def main(argv=None) -> list[dict]:
     if a.episodes < 1:
         raise SystemExit("--episodes must be >= 1")
     rows = measure(a.ckpt, a.episodes, a.replan_every, a.seed)
-    base = rows[0]["ms_per_step"]
+    base, load = rows[0]["ms_per_step"], os.getloadavg()
     print(f"tabletop rollouts, {a.ckpt or 'default policy, initial weights'}, replan_every {a.replan_every}, "
-          f"{os.cpu_count()} CPUs; same outcome in {rows[0]['same_outcome']}/{a.episodes} episodes")
+          f"{os.cpu_count()} CPUs, load average {load[0]:.2f}; same outcome in {rows[0]['same_outcome']}/{a.episodes} "
+          "episodes")
     print(f"{'way':<28} {'episodes':>8} {'steps':>7} {'ms/step':>8} {'s/episode':>10} {'speed-up':>9}")
     for r in rows:
         print(f"{r['way']:<28} {r['episodes']:>8} {r['steps']:>7} {r['ms_per_step']:>8.1f} {r['s_per_episode']:>10.2f} "
