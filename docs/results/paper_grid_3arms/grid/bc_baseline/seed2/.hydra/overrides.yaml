@@ -1,0 +1,4 @@
+- +experiment=bc_baseline
+- seed=2
+- +sweep=paper
+- after_train.paper.workers=1

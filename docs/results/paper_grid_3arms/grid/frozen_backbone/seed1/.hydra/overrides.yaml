@@ -1,0 +1,4 @@
+- +experiment=frozen_backbone
+- seed=1
+- +sweep=paper
+- after_train.paper.workers=1
