@@ -1,0 +1,4 @@
+- +experiment=align_only
+- seed=2
+- +sweep=paper
+- after_train.paper.workers=1
