@@ -72,6 +72,19 @@ def test_grid_arms_are_the_varying_overrides(tmp_path: Path) -> None:
     assert [a.metrics["m"].mean for a in agg.arms] == [0.5, 2.5]
 
 
+def test_a_metric_only_one_arm_has_is_left_out_of_the_others(tmp_path: Path) -> None:
+    # co-training logs a VQA loss BC has not; one co-training seed also lacks it (an older run)
+    _job(tmp_path, 0, ["+experiment=bc_baseline", "seed=0"], {"m": 1.0})
+    _job(tmp_path, 1, ["+experiment=bc_baseline", "seed=1"], {"m": 3.0})
+    _job(tmp_path, 2, ["+experiment=cotrain", "seed=0"], {"m": 2.0, "loss_vqa": 0.25})
+    _job(tmp_path, 3, ["+experiment=cotrain", "seed=1"], {"m": 4.0})
+    arms = {a.arm: a for a in aggregate(tmp_path).arms}
+    assert set(arms["bc_baseline"].metrics) == {"m"} and arms["bc_baseline"].metrics["m"].mean == pytest.approx(2.0)
+    vqa = arms["cotrain"].metrics["loss_vqa"]
+    assert (vqa.mean, vqa.n, vqa.std) == (0.25, 1, None) and arms["cotrain"].metrics["m"].n == 2
+    assert "| bc_baseline |" in to_markdown(aggregate(tmp_path))
+
+
 def test_files_written(multirun: Path, tmp_path_factory: pytest.TempPathFactory) -> None:
     out = tmp_path_factory.mktemp("agg")
     run_aggregate(dir=multirun, out_dir=out, metrics=["val/*", "eval/*/clean"], digits=3)

@@ -120,7 +120,8 @@ def test_approx_and_threshold_claims() -> None:
 
 # ----------------------------------------------------------------------------- hand-made grid
 def _job(root: Path, arm: str, seed: int, pro: float, plus: float, vqa: tuple[float, float], cka: list[float],
-         align: float | None, train_s: float = 100.0, warmup: str | None = "store/ab12") -> None:
+         align: float | None, train_s: float = 100.0, warmup: str | None = "store/ab12",
+         warmup_times: dict[str, float] | None = None) -> None:
     d = root / arm / f"seed{seed}"
     (d / ".hydra").mkdir(parents=True)
     (d / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"+experiment={arm}", f"seed={seed}", "+sweep=paper"]))
@@ -133,7 +134,7 @@ def _job(root: Path, arm: str, seed: int, pro: float, plus: float, vqa: tuple[fl
                          "wall_s": {"eval/tabletop_pro": 10.0},
                          "rollouts": {"tabletop_pro": {"episodes": 20, "env_steps": 4000}}}}
     if warmup is not None:
-        metrics["head_warmup"] = {"store_entry": warmup, "val_loss_action_after": 0.1}
+        metrics["head_warmup"] = {"store_entry": warmup, "val_loss_action_after": 0.1, **(warmup_times or {})}
     if align is not None:
         metrics["paper"]["rollout_alignment"] = {"benchmark": "tabletop_pro", "alignment_mean": align,
                                                  "success": pro, "pearson_r": 0.3}
@@ -149,11 +150,16 @@ def grid(tmp_path: Path) -> Path:
     # full vs BC on PRO: 0.70/0.80/0.90 vs 0.50/0.60/0.70 -> d = 0.2, S = 0.2: not shown (bars touch)
     # full vs BC on Plus: 0.9/0.9/0.9 vs 0.5/0.6/0.7 -> d = 0.3 > S = 0.1: holds
     # VQA retention: BC 0.1 (< 0.5 by far), full 0.8
+    # The cost: full's seed 0 computed the warm-up (60 s of stages in its 160 s train stage), BC's seed 1 loaded
+    # it after a 5 s wait; either way only the finetuning's 100 s (full) or 80 s (BC) per 50 steps counts.
+    computed = {"locator_cache_s": 10.0, "locator_train_s": 20.0, "cache_s": 25.0, "train_s": 5.0}
     for s, (pro, plus) in enumerate([(0.7, 0.9), (0.8, 0.9), (0.9, 0.9)]):
-        _job(tmp_path, "anchor_align", s, pro, plus, (0.5, 0.4), [0.95, 0.9], align=0.8)
+        _job(tmp_path, "anchor_align", s, pro, plus, (0.5, 0.4), [0.95, 0.9], align=0.8,
+             train_s=160.0 if s == 0 else 100.0, warmup_times=computed if s == 0 else None)
     for s, (pro, plus) in enumerate([(0.5, 0.5), (0.6, 0.6), (0.7, 0.7)]):
-        _job(tmp_path, "bc_baseline", s, pro, plus, (0.5, 0.05), [0.6, 0.3], align=0.15, train_s=80.0,
-             warmup=f"/elsewhere/store/{'cd34' if s == 2 else 'ab12'}")  # the same entry by its name, wherever the store
+        _job(tmp_path, "bc_baseline", s, pro, plus, (0.5, 0.05), [0.6, 0.3], align=0.15, train_s=85.0 if s == 1 else 80.0,
+             warmup=f"/elsewhere/store/{'cd34' if s == 2 else 'ab12'}",  # the same entry by its name, wherever the store
+             warmup_times={"store_load_s": 5.0, **computed} if s == 1 else None)  # a loaded record keeps its maker's stages
     # one unfinished run (no metrics.json): reported as missing, not counted
     d = tmp_path / "anchor_only" / "seed0" / ".hydra"
     d.mkdir(parents=True)
@@ -181,9 +187,10 @@ def test_report_on_hand_made_grid(grid: Path, tmp_path: Path) -> None:
     assert v["alignment: full > BC (rollouts, PRO)"] == HOLDS
     assert v["full > anchor-only (PRO)"] == NOT_MEASURED  # anchor_only never finished
     assert v["co-training + KI below BC on perturbed success (Plus)"] == NOT_MEASURED
-    # the cost: 100 s / 50 steps vs 80 s / 50 steps, from the runs' own timings
+    # the cost: 100 s / 50 steps vs 80 s / 50 steps of finetuning, from the runs' own timings, warm-ups left out
     cost = {a["arm"]: a["metrics"]["cost/s_per_step"] for a in data["aggregate"]["arms"]}
     assert cost["anchor_align"]["mean"] == pytest.approx(2.0) and cost["bc_baseline"]["mean"] == pytest.approx(1.6)
+    assert cost["anchor_align"]["std"] == pytest.approx(0.0, abs=1e-12) and cost["bc_baseline"]["std"] == pytest.approx(0.0, abs=1e-12)
     # the table's cells: mean ± std in percent points with n
     assert "| full > BC on perturbed success (PRO) (`eval/tabletop_pro/axis_mean`) | LIBERO-PRO mean 71.9 vs 61.0" in md
     assert "full 80.0 ± 10.0 (n=3) vs BC 60.0 ± 10.0 (n=3) | **not shown** (d = +20.0 pp, S = 20.0 pp) |" in md

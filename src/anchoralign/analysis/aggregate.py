@@ -169,14 +169,16 @@ def aggregate(multirun_dir: str | Path, metrics: Iterable[str] | None = None) ->
         arms.setdefault(_label(arm), (arm, []))[1].append(job)
     out = []
     for label, (arm, members) in arms.items():
-        stats = {m: _stat([j.metrics[m] for j in members if m in j.metrics]) for m in names}
+        # A metric only some arms have (co-training's VQA loss, a warm-up's stage times) is left out of the others.
+        values = {m: [j.metrics[m] for j in members if m in j.metrics] for m in names}
+        stats = {m: _stat(v) for m, v in values.items() if v}
         out.append(
             ArmStats(
                 arm=label,
                 overrides=arm,
                 seeds=[j.seed if j.seed is not None else "-" for j in members],
                 jobs=[str(j.path.relative_to(root)) for j in members],
-                metrics={m: s for m, s in stats.items() if s.n},
+                metrics=stats,
             )
         )
     return Aggregate(dir=str(root), arms=out, metric_names=names, missing=missing)

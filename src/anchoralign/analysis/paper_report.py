@@ -29,6 +29,7 @@ import numpy as np
 from anchoralign.analysis.aggregate import Aggregate, ArmStats, Stat, aggregate
 from anchoralign.analysis.claims import ARM_LABELS, PAPER_CLAIMS, Claim, claims_markdown, fmt_stat, judge_all
 from anchoralign.analysis.report import json_clean
+from anchoralign.training.head_warmup import warmup_seconds
 
 SUITES = (  # (column, metric)
     ("tabletop (clean)", "eval/tabletop/pooled"),
@@ -66,7 +67,9 @@ def _job_metrics(root: Path, arm: ArmStats) -> list[tuple[str, dict]]:
 
 
 def add_cost(agg: Aggregate) -> None:
-    """``cost/s_per_step`` per arm: each run's training wall time / its steps (time_s.train / global_step).
+    """``cost/s_per_step`` per arm: each run's finetuning wall time / its steps ((time_s.train - its head
+    warm-up's seconds) / global_step). The warm-up is left out because one run of a grid computes it and the
+    others load it (cotrain_ki's first seed would otherwise count ~2,000 s of warm-up as ~7 s a step).
     A run resumed from a checkpoint counts only its last process's time, so its figure is low."""
     root = Path(agg.dir)
     for arm in agg.arms:
@@ -74,7 +77,7 @@ def add_cost(agg: Aggregate) -> None:
         for _, m in _job_metrics(root, arm):
             t, n = (m.get("time_s") or {}).get("train"), m.get("global_step")
             if t is not None and n:
-                vals.append(float(t) / float(n))
+                vals.append((float(t) - warmup_seconds(m.get("head_warmup") or {})) / float(n))
         s = _stat(vals)
         if s is not None:
             arm.metrics[COST] = s
@@ -357,7 +360,8 @@ def build_report(dir: str | Path, claims: Sequence[Claim] = PAPER_CLAIMS, train_
            "rollout, then over rollouts; r correlates it with rollout success (undefined when every rollout "
            "has the same outcome).", ""]
     md += ["## Cost per arm", "", _table(arms, [("wall s per training step (runs)", COST)], pct=False), "",
-           "Measured in the grid's own runs (time_s.train / global_step) on a machine shared with other jobs; a "
+           "Measured in the grid's own runs ((time_s.train − the run's head warm-up) / global_step: the run that "
+           "computes a shared warm-up would otherwise count it as finetuning) on a machine shared with other jobs; a "
            "resumed run counts only its last process.", ""]
     if train_cost:
         md += [_train_cost_markdown(train_cost), ""]

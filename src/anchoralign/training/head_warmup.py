@@ -40,6 +40,7 @@ import logging
 import random
 import time
 from dataclasses import asdict, dataclass, replace
+from typing import Any
 
 import lightning.pytorch as pl
 import numpy as np
@@ -463,6 +464,28 @@ def cache_scenes(policy, datamodule, cfg: HeadWarmupConfig, progress: bool = Tru
     loader = DataLoader(scenes, batch_size=int(cfg.cache_batch_size), collate_fn=EvalViewCollate(getattr(aug, "crop_area", None)))
     return (cache_contexts(policy, loader, f"cache {'hover' if hover else 'locator'} scenes", progress),
             torch.from_numpy(scenes.grounding), torch.from_numpy(scenes.proprio))
+
+
+# The stages a computed warm-up records (HeadWarmup.result), in the order they run, with their names.
+WARMUP_STAGES = (("locator scenes", "locator_cache_s"), ("locator fit", "locator_train_s"),
+                 ("hover scenes", "hover_cache_s"), ("hover fit", "hover_train_s"),
+                 ("demo-frame cache", "cache_s"), ("head steps", "train_s"))
+
+
+def warmup_stage_seconds(record: dict[str, Any]) -> list[tuple[str, float]]:
+    """(stage, seconds) of a warm-up this run computed; [] for one it loaded (its stage times are the maker's)."""
+    if "store_load_s" in record:
+        return []
+    return [(name, float(record[k])) for name, k in WARMUP_STAGES if k in record]
+
+
+def warmup_seconds(record: dict[str, Any]) -> float:
+    """Seconds this run's train stage spent on its head warm-up (a metrics.json `head_warmup` record): the
+    store's key, load and any wait for another copy's entry when it was loaded, the stages' sum when computed.
+    A loaded record still carries its maker's stage times, which are not this run's."""
+    if "store_load_s" in record:
+        return float(record["store_load_s"])
+    return sum(v for _, v in warmup_stage_seconds(record))
 
 
 class HeadWarmup(pl.Callback):

@@ -28,6 +28,7 @@ from anchoralign.models.policy import VLAPolicy, build_policy
 from anchoralign.paths import run_dir
 from anchoralign.training import holds
 from anchoralign.training.export import export_policy
+from anchoralign.training.head_warmup import warmup_seconds, warmup_stage_seconds
 from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
 
 log = logging.getLogger(__name__)
@@ -277,14 +278,12 @@ def build_cnn_module(cfg: DictConfig, datamodule, sample, resolved: dict):
 
 
 def warmup_time_line(warm: dict[str, Any], train_s: float) -> str:
-    """Where the train stage's seconds went, from the head warm-up's record (HeadWarmup.metrics); '' without one."""
+    """Where the train stage's seconds went, from the head warm-up's record (HeadWarmup.result); '' without one."""
+    spent = warmup_seconds(warm)
     if "store_load_s" in warm:
-        return f"warm-up loaded from the store in {warm['store_load_s']:.0f} s, finetuning {train_s - warm['store_load_s']:.0f} s"
-    parts = [("locator scenes", "locator_cache_s"), ("locator fit", "locator_train_s"), ("hover scenes", "hover_cache_s"),
-             ("hover fit", "hover_train_s"), ("demo-frame cache", "cache_s"), ("head steps", "train_s")]
-    done = [(name, float(warm[k])) for name, k in parts if k in warm]
+        return f"warm-up loaded from the store in {spent:.0f} s, finetuning {train_s - spent:.0f} s"
+    done = warmup_stage_seconds(warm)
     if not done:
         return ""
-    total = sum(v for _, v in done)
-    return (f"warm-up {total:.0f} s (" + ", ".join(f"{name} {v:.0f} s" for name, v in done)
-            + f"), finetuning and the rest {train_s - total:.0f} s")
+    return (f"warm-up {spent:.0f} s (" + ", ".join(f"{name} {v:.0f} s" for name, v in done)
+            + f"), finetuning and the rest {train_s - spent:.0f} s")
