@@ -199,6 +199,13 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
           b="cotrain_ki"),
     Claim("co-training + KI below BC on perturbed success (PRO)", "43.8 vs 61.0 (Tab. 1)", _PRO, "bc_baseline",
           b="cotrain_ki"),
+    Claim("alignment: full > co-training + KI (rollouts, PRO)", "78.4 % vs 14.3 % (Tab. alignment)",
+          "paper/rollout_alignment/alignment_mean", "anchor_align", b="cotrain_ki"),
+    Claim("alignment: full > co-training (rollouts, PRO)", "co-trained VLAs are misaligned: MolmoAct, ChatVLA, "
+          "Magma (App. diagnostic table); co-training + KI 14.3 %", "paper/rollout_alignment/alignment_mean",
+          "anchor_align", b="cotrain"),
+    Claim("full > co-training + KI on position swap", "LIBERO-PRO pos. swap 22.6 vs 0.0 (Tab. 1)",
+          "eval/tabletop_pro/per_axis/position_swap/success_rate", "anchor_align", b="cotrain_ki"),
     Claim("full costs less per step than co-training + KI", "1.64 vs 2.50 s/it (App. training cost)",
           "cost/s_per_step", "cotrain_ki", b="anchor_align", pct=False),
 )
