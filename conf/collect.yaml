@@ -19,6 +19,7 @@ max_tries: null       # demos: attempts before giving up; null = 2 * n_episodes 
 heldout_fraction: 0.1 # vqa: share of scenes in the held-out split
 workers: 2            # demos: expert processes (the parent encodes and writes); same dataset for any count
 aim_noise: 0.0        # demos: the expert first hovers off the target by N(0, this) m per axis, then corrects
+dart_noise: 0.0       # demos: DART, the approach and descent executed with noise of this std (m per step), labels the expert's
 codec: av1            # av1 (libsvtav1, LeRobot's default) | h264 (libx264)
 crf: 20               # video quality (lower = better); LeRobot's default is 30
 progress: true

@@ -59,8 +59,10 @@ class PrivilegedDemos:
         return out
 
 
-def collect_privileged(n_episodes: int, seed: int = 0, max_steps: int = 150, progress: bool = True) -> PrivilegedDemos:
-    """The scripted expert's successful episodes, recorded with the privileged features."""
+def collect_privileged(n_episodes: int, seed: int = 0, max_steps: int = 150, progress: bool = True,
+                       dart_noise: float = 0.0) -> PrivilegedDemos:
+    """The scripted expert's successful episodes, recorded with the privileged features (`dart_noise`:
+    collect_demos' DART noise, m per step)."""
     from tqdm.auto import tqdm
 
     from anchoralign.data.collect import run_expert_episode
@@ -75,7 +77,8 @@ def collect_privileged(n_episodes: int, seed: int = 0, max_steps: int = 150, pro
             while kept < n_episodes:
                 if tried >= 2 * n_episodes + 10:
                     raise RuntimeError(f"the expert kept only {kept} of {tried} episodes")
-                ep = run_expert_episode(env, seed * EPISODE_SEED_STRIDE + tried, keep_images=False)
+                ep = run_expert_episode(env, seed * EPISODE_SEED_STRIDE + tried, keep_images=False,
+                                        dart_noise=dart_noise)
                 tried += 1
                 if ep.success:
                     n = len(ep.actions)
@@ -203,12 +206,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
                          "the plate's x/y with this RMS length (cm); each is rolled out with the largest demo count's MLP")
     ap.add_argument("--relative", action="store_true",
                     help="also hand the MLP the target's and the plate's x/y minus the gripper's")
+    ap.add_argument("--dart-noise", type=float, default=0.0,
+                    help="collect the demos with DART's executed noise of this std (m per step; data/collect.py)")
     args = ap.parse_args(argv)
     counts = sorted({int(c) for c in args.demos.split(",")})
     if counts[0] < 1:
         raise SystemExit("--demos: counts must be >= 1")
     torch.set_num_threads(1)
-    demos = collect_privileged(counts[-1], seed=args.seed)
+    demos = collect_privileged(counts[-1], seed=args.seed, dart_noise=args.dart_noise)
     print(f"collected {demos.n_episodes} privileged demos ({len(demos.actions)} frames) in {demos.wall_s:.0f} s")
     rows = []
     for n in counts:
@@ -230,7 +235,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                      "success": float(res.summary["pooled"]), "episodes": args.episodes})
     replan = f"replan every {args.replan_every}" if args.replan_every else f"open-loop chunks of {args.chunk_size}"
     inputs = "absolute + relative positions" if args.relative else "absolute positions"
-    print(f"\nprivileged BC on tabletop ({args.episodes} episodes, {replan}, {args.steps} steps, {inputs})")
+    dart = f", DART demos ({args.dart_noise:g} m per step)" if args.dart_noise else ""
+    print(f"\nprivileged BC on tabletop ({args.episodes} episodes, {replan}, {args.steps} steps, {inputs}{dart})")
     print("| demos | perception error (cm) | frames | train L1 | success |\n|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['demos']} | {r.get('noise_cm', 0):g} | {r['frames']} | {r['train_l1']:.4f} | {r['success']:.0%} |")

@@ -169,12 +169,15 @@ def test_worker_processes_collect_the_same_dataset(tmp_path):
     """workers=2 runs the expert in spawned processes; the kept episodes, their order and contents are
     those of the in-process collection (each episode depends on its seed only)."""
     # aim_noise reaches the workers' experts too (their demos equal the in-process ones, not the clean ones)
-    one = collect_demos(n_episodes=2, out=tmp_path / "one", seed=0, image_size=32, progress=False, aim_noise=0.03)
+    # (and so does dart_noise)
+    one = collect_demos(n_episodes=2, out=tmp_path / "one", seed=0, image_size=32, progress=False, aim_noise=0.03,
+                        dart_noise=0.005)
     two = collect_demos(n_episodes=2, out=tmp_path / "two", seed=0, image_size=32, progress=False, workers=2,
-                        aim_noise=0.03)
+                        aim_noise=0.03, dart_noise=0.005)
     clean = collect_demos(n_episodes=2, out=tmp_path / "clean", seed=0, image_size=32, progress=False)
     assert one.kept_seeds == two.kept_seeds and one.frames == two.frames
-    assert one.aim_noise == 0.03 and json.loads((tmp_path / "two" / SUMMARY_FILE).read_text())["aim_noise"] == 0.03
+    summary = json.loads((tmp_path / "two" / SUMMARY_FILE).read_text())
+    assert one.aim_noise == 0.03 and summary["aim_noise"] == 0.03 and summary["dart_noise"] == 0.005
     a, b, c = LeRobotSource(tmp_path / "one"), LeRobotSource(tmp_path / "two"), LeRobotSource(tmp_path / "clean")
     for e in range(2):
         assert a.instruction(e) == b.instruction(e)
@@ -188,8 +191,49 @@ def test_worker_processes_collect_the_same_dataset(tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
+@pytest.mark.mujoco
+def test_dart_executes_noise_on_the_way_to_the_grasp_and_labels_the_experts_correction():
+    """dart_noise: the env steps with the expert's action plus correlated noise while the gripper goes to the
+    grasp; the recorded actions are the expert's own at the states reached (which differ from the clean
+    run's: the expert corrects); nothing is noised from the close on, nor rotation or gripper; the noise
+    is drawn from the episode's seed."""
+    from anchoralign.data.collect import run_expert_episode
+
+    class Recording(tabletop.TabletopEnv):
+        def reset(self, seed):
+            self.executed = []
+            return super().reset(seed)
+
+        def step(self, action):
+            self.executed.append(np.array(action, copy=True))
+            return super().step(action)
+
+    env = Recording(tabletop.TabletopConfig(image_size=16, max_steps=150))
+    try:
+        clean = run_expert_episode(env, 0, keep_images=False)
+        assert clean.success and np.array_equal(np.stack(env.executed), clean.actions)  # no noise: labels ran
+        noisy = run_expert_episode(env, 0, keep_images=False, dart_noise=0.01)
+        diff = np.stack(env.executed) - noisy.actions
+        close = int(np.argmax(noisy.actions[:, 6] > 0))  # the first step the expert closes the gripper
+        assert noisy.success and 20 < close < len(noisy.actions)
+        assert not diff[:, 3:].any() and not diff[close:].any()
+        assert (np.abs(diff[:close, :3]).max(axis=1) > 0).mean() > 0.9  # clipping at the action bound aside
+        # 1 cm of the controller's goal per step is 0.2 action units (POS_UNIT 5 cm); the AR(1) drift starts at 0
+        assert 0.1 < diff[:close, :3].std() < 0.3
+        assert len(noisy.actions) != len(clean.actions) or not np.array_equal(noisy.actions, clean.actions)
+        assert not np.allclose(noisy.actions[:close, :3], clean.actions[:close, :3])
+        again = run_expert_episode(env, 0, keep_images=False, dart_noise=0.01)
+        assert np.array_equal(again.actions, noisy.actions) and np.array_equal(again.states, noisy.states)
+    finally:
+        env.close()
+    for bad in (-0.01, 0.2, True):
+        with pytest.raises(CollectConfigError, match="dart_noise is the std of DART's executed noise"):
+            collect_demos(n_episodes=1, out="/nonexistent/never-made", dart_noise=bad)
+
+
 def test_aim_noise_is_refused_for_meta_world():
     from anchoralign.data.collect import run_collect
 
-    with pytest.raises(CollectConfigError, match="Meta-World's experts have none"):
-        run_collect({"benchmark": {"name": "metaworld"}, "n_episodes": 1, "aim_noise": 0.02})
+    for key in ("aim_noise", "dart_noise"):
+        with pytest.raises(CollectConfigError, match=f"{key} is the tabletop expert's.*Meta-World's experts have none"):
+            run_collect({"benchmark": {"name": "metaworld"}, "n_episodes": 1, key: 0.02})

@@ -47,3 +47,6 @@ collect:                   # used only when root holds no dataset (one collected
   # (demos of the correction a policy off by its locator's error needs). 0.02 with the default
   # recipe: 14/50 and 21/100 at benchmark seeds 0 and 1, where clean demos gave 13/50 and 32/100
   aim_noise: 0.0
+  # > 0: DART, the expert's approach and descent executed with correlated noise of this std (m per step)
+  # and labelled with the expert's own correcting action (data/collect.py); 0: the expert's actions
+  dart_noise: 0.0

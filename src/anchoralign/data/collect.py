@@ -7,7 +7,17 @@
 Tabletop demos (`collect_demos`): the scripted expert runs in `TabletopEnv` (split=train) with
 episode seeds ``seed * 1_000_003 + attempt``; only successful episodes are written, until
 `n_episodes` are kept (at most `max_tries` attempts). Each kept step pairs the observation with the
-action taken from it.
+action taken from it, or with `dart_noise` > 0 with the expert's action there while a noisy one is
+executed (DART, below).
+
+DART (Laskey et al., 2017, "DART: Noise Injection for Robust Imitation Learning"): clean demos only
+visit states the expert's own actions lead to, so a policy that drifts off them (here: a gripper a
+centimetre or two beside its target, where the locator's error puts it) has never seen the action
+that corrects it. With `dart_noise` = sigma, the executed translation is the expert's plus
+correlated Gaussian noise of std sigma metres of the controller's goal per step (an AR(1) process,
+`DART_CORRELATION`), during the approach and the descent only (`DART_PHASES`: noise while holding
+the object drops it and the episode is discarded); the recorded label is always the expert's own
+action at the state reached, which corrects the drift. The noise is drawn from the episode's seed.
 
 Meta-World demos (`collect_metaworld_demos`): episode i runs task i mod T on training goal ⌊i / T⌋
 (mod 50) with the task's `metaworld.policies` expert; only successful episodes are written. Actions
@@ -22,6 +32,7 @@ this floor's.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import time
@@ -35,8 +46,13 @@ SUMMARY_FILE = "collect_summary.json"
 KINDS = ("demos", "vqa")
 # Keys `conf/collect.yaml` defines; anything else (e.g. added with `+key=`) is a typo.
 CONFIG_KEYS = {"kind", "benchmark", "n_episodes", "n_scenes", "out", "seed", "image_size", "overwrite", "max_steps",
-               "max_tries", "heldout_fraction", "codec", "crf", "progress", "workers", "aim_noise"}
+               "max_tries", "heldout_fraction", "codec", "crf", "progress", "workers", "aim_noise", "dart_noise"}
 EPISODE_SEED_STRIDE = 1_000_003
+# DART's noise: only while the gripper goes to the grasp (ScriptedExpert.phase_name), where a policy's error
+# costs the grasp; correlated from step to step so that an offset persists long enough for the arm to reach
+# it (uncorrelated noise is mostly filtered out by the arm's own lag).
+DART_PHASES = ("approach", "descend")
+DART_CORRELATION = 0.9
 
 
 @dataclass
@@ -50,13 +66,19 @@ class ExpertEpisode:
     images: dict[str, np.ndarray]  # camera -> [T, H, W, 3] uint8; empty with keep_images=False
 
 
-def run_expert_episode(env, ep_seed: int, keep_images: bool = True, aim_noise: float = 0.0) -> ExpertEpisode:
+def run_expert_episode(env, ep_seed: int, keep_images: bool = True, aim_noise: float = 0.0,
+                       dart_noise: float = 0.0) -> ExpertEpisode:
     """Reset `env` (a TabletopEnv) to `ep_seed` and let the scripted expert act until the episode ends
-    (`aim_noise`: ScriptedExpert's off-target first hover point, drawn from the episode's seed)."""
+    (`aim_noise`: ScriptedExpert's off-target first hover point; `dart_noise`: DART's executed noise, m per
+    step, the module docstring; both drawn from the episode's seed). `actions` are the expert's labels."""
     from anchoralign.sim.tabletop import ScriptedExpert
+    from anchoralign.sim.tabletop.expert import POS_UNIT
 
     obs = env.reset(ep_seed)
     expert = ScriptedExpert(env, aim_noise=aim_noise, seed=ep_seed)
+    # its own stream (not the expert's aim draw), so dart_noise=0 leaves every other draw as it was
+    rng = np.random.default_rng([int(ep_seed), 0xDA27])
+    drift = np.zeros(3)
     imgs: dict[str, list[np.ndarray]] = {c: [] for c in env.cfg.cameras} if keep_images else {}
     states, actions = [], []
     success = done = False
@@ -66,7 +88,13 @@ def run_expert_episode(env, ep_seed: int, keep_images: bool = True, aim_noise: f
             imgs[c].append(obs.images[c])
         states.append(obs.proprio)
         actions.append(a)
-        obs, success, done, _ = env.step(a)
+        executed = a
+        if dart_noise > 0 and expert.phase_name in DART_PHASES:
+            rho = DART_CORRELATION
+            drift = rho * drift + math.sqrt(1.0 - rho * rho) * rng.normal(0.0, dart_noise, 3)
+            executed = a.copy()
+            executed[:3] = np.clip(a[:3] + drift / POS_UNIT, -1.0, 1.0)
+        obs, success, done, _ = env.step(executed)
     return ExpertEpisode(int(ep_seed), bool(success), np.stack(states), np.stack(actions),
                          {c: np.stack(v) for c, v in imgs.items()})
 
@@ -91,6 +119,7 @@ class CollectSummary:
     kept_seeds: list[int] = field(default_factory=list)
     mean_episode_length: float = 0.0
     aim_noise: float = 0.0  # the expert's hover offset (m per axis; 0: straight to the target)
+    dart_noise: float = 0.0  # DART's executed noise (m per step; 0: the expert's own actions are executed)
 
     def table(self) -> str:
         rows = [("episodes tried", self.episodes_tried), ("episodes kept", self.episodes_kept),
@@ -135,38 +164,39 @@ def _positive_int(name: str, v: Any) -> int:
 
 
 _WORKER_ENV = None  # one env per collection worker process (spawned; MuJoCo contexts do not fork)
-_WORKER_AIM_NOISE = 0.0
+_WORKER_EXPERT: dict[str, float] = {}  # run_expert_episode's noise options in this worker
 
 
-def _worker_init(image_size: int, max_steps: int, aim_noise: float = 0.0) -> None:
-    global _WORKER_ENV, _WORKER_AIM_NOISE
+def _worker_init(image_size: int, max_steps: int, expert: dict[str, float]) -> None:
+    global _WORKER_ENV, _WORKER_EXPERT
     import torch
 
     torch.set_num_threads(1)
     from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
 
     _WORKER_ENV = TabletopEnv(TabletopConfig(image_size=image_size, max_steps=max_steps, split="train"))
-    _WORKER_AIM_NOISE = float(aim_noise)
+    _WORKER_EXPERT = dict(expert)
 
 
 def _worker_episode(ep_seed: int) -> tuple[ExpertEpisode, str]:
-    ep = run_expert_episode(_WORKER_ENV, ep_seed, aim_noise=_WORKER_AIM_NOISE)
+    ep = run_expert_episode(_WORKER_ENV, ep_seed, **_WORKER_EXPERT)
     return ep, _WORKER_ENV.instruction
 
 
-def _episodes_in_order(env, seeds, workers: int, image_size: int, max_steps: int, aim_noise: float = 0.0):
+def _episodes_in_order(env, seeds, workers: int, image_size: int, max_steps: int, expert: dict[str, float]):
     """(seed, episode, instruction) for `seeds` in order: here, or from `workers` processes that run
-    ahead (each episode depends on its seed only, so the dataset is the same whatever `workers` is)."""
+    ahead (each episode depends on its seed only, so the dataset is the same whatever `workers` is).
+    `expert`: run_expert_episode's noise options."""
     if workers <= 1:
         for sd in seeds:
-            ep = run_expert_episode(env, sd, aim_noise=aim_noise)
+            ep = run_expert_episode(env, sd, **expert)
             yield sd, ep, env.instruction
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                             initargs=(image_size, max_steps, aim_noise)) as pool:
+                             initargs=(image_size, max_steps, expert)) as pool:
         pending: list = []
         it = iter(seeds)
         for sd in it:  # keep 2 episodes per worker in flight, consume in seed order
@@ -184,12 +214,13 @@ def _episodes_in_order(env, seeds, workers: int, image_size: int, max_steps: int
 def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
                   overwrite: bool = False, max_steps: int = 150, max_tries: int | None = None,
                   codec: str = "av1", crf: int = 20, progress: bool = True, workers: int = 1,
-                  aim_noise: float = 0.0) -> CollectSummary:
+                  aim_noise: float = 0.0, dart_noise: float = 0.0) -> CollectSummary:
     """Run the scripted expert and write its successful episodes as a LeRobot v3.0 dataset.
 
     `workers` > 1 runs the expert in that many processes (the parent encodes and writes); the kept
     episodes are the first `n_episodes` successes in seed order either way. `aim_noise` (m, per axis):
-    the expert first hovers off the target by that much and corrects (sim/tabletop/expert.py)."""
+    the expert first hovers off the target by that much and corrects (sim/tabletop/expert.py).
+    `dart_noise` (m per step): DART's noise on the executed approach and descent, labels clean (above)."""
     n_episodes = _positive_int("n_episodes", n_episodes)
     workers = _positive_int("workers", workers)
     image_size = _positive_int("image_size", image_size)
@@ -202,6 +233,9 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
     if isinstance(aim_noise, bool) or not isinstance(aim_noise, (int, float)) or not 0 <= aim_noise <= 0.1:
         raise CollectConfigError(f"aim_noise is the expert's hover offset in metres per axis, 0 to 0.1; got "
                                  f"{aim_noise!r}: set e.g. aim_noise=0.02")
+    if isinstance(dart_noise, bool) or not isinstance(dart_noise, (int, float)) or not 0 <= dart_noise <= 0.05:
+        raise CollectConfigError(f"dart_noise is the std of DART's executed noise in metres per step, 0 to 0.05; "
+                                 f"got {dart_noise!r}: set e.g. dart_noise=0.01")
     path = check_output_dir(out, overwrite)
 
     # Heavy imports only now: bad input above fails in milliseconds.
@@ -224,7 +258,8 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
         with LeRobotWriter(path, cams, fps=env_cfg.control_freq, codec=codec, crf=crf, overwrite=overwrite) as w, \
                 tqdm(total=n_episodes, desc="collect demos", unit="ep", disable=not progress) as bar:
             t0 = time.perf_counter()
-            for ep_seed, ep, instruction in _episodes_in_order(env, seeds, workers, image_size, max_steps, float(aim_noise)):
+            expert = {"aim_noise": float(aim_noise), "dart_noise": float(dart_noise)}
+            for ep_seed, ep, instruction in _episodes_in_order(env, seeds, workers, image_size, max_steps, expert):
                 tried += 1
                 steps += len(ep.actions)
                 sim_time += time.perf_counter() - t0
@@ -250,7 +285,8 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
         kind="demos", out=str(path), episodes_tried=tried, episodes_kept=kept,
         expert_success_rate=kept / tried, frames=frames, wall_time_s=time.perf_counter() - t_start,
         env_steps=steps, env_steps_per_s=steps / max(sim_time, 1e-9), seed=int(seed), image_size=image_size,
-        kept_seeds=kept_seeds, mean_episode_length=frames / kept, aim_noise=float(aim_noise))
+        kept_seeds=kept_seeds, mean_episode_length=frames / kept, aim_noise=float(aim_noise),
+        dart_noise=float(dart_noise))
     (path / SUMMARY_FILE).write_text(json.dumps(asdict(summary), indent=2))
     return summary
 
@@ -363,9 +399,10 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
         raise CollectConfigError(f"benchmark={name!r}: demos come from benchmark=tabletop (the embedded world) "
                                  "or benchmark=metaworld (Meta-World's scripted experts)")
     if name == "metaworld":
-        if cfg.get("aim_noise"):
-            raise CollectConfigError("aim_noise is the tabletop expert's (sim/tabletop/expert.py): Meta-World's "
-                                     "experts have none; drop aim_noise")
+        for key in ("aim_noise", "dart_noise"):
+            if cfg.get(key):
+                raise CollectConfigError(f"{key} is the tabletop expert's (sim/tabletop/expert.py, data/collect.py): "
+                                         f"Meta-World's experts have none; drop {key}")
         if kind != "demos":
             raise CollectConfigError("benchmark=metaworld collects action demos only: drop kind=vqa")
         env = dict(bench.get("env") or {})
@@ -383,7 +420,7 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
                           max_steps=cfg.get("max_steps", 150), max_tries=cfg.get("max_tries"),
                           codec=cfg.get("codec", "av1"), crf=cfg.get("crf", 20),
                           progress=bool(cfg.get("progress", True)), workers=cfg.get("workers", 1),
-                          aim_noise=cfg.get("aim_noise", 0.0))
+                          aim_noise=cfg.get("aim_noise", 0.0), dart_noise=cfg.get("dart_noise", 0.0))
         print(s.table())
         return s
     if kind == "vqa":

@@ -150,7 +150,7 @@ class AnchorAlignDataModule(pl.LightningDataModule):
 
     # ------------------------------------------------------------------ hooks
     # collect_demos options that change what the demos are; a dataset collected with other values is stale
-    RECIPE_KEYS = {"seed": 0, "image_size": None, "aim_noise": 0.0}  # the summary's value when it lacks the key
+    RECIPE_KEYS = {"seed": 0, "image_size": None, "aim_noise": 0.0, "dart_noise": 0.0}  # the summary's value when it lacks the key
 
     def prepare_data(self) -> None:
         if self.collect_kwargs is None:
