@@ -164,6 +164,9 @@ def grid(tmp_path: Path) -> Path:
     d = tmp_path / "anchor_only" / "seed0" / ".hydra"
     d.mkdir(parents=True)
     (d / "overrides.yaml").write_text(yaml.safe_dump(["+experiment=anchor_only", "seed=0"]))
+    # one run still evaluating itself: its first suite is written, its metrics.json not yet
+    _job(tmp_path, "cotrain_ki", 0, 0.2, 0.1, (0.5, 0.5), [0.5, 0.5], align=0.1)
+    (tmp_path / "cotrain_ki" / "seed0" / "metrics.json").unlink()
     return tmp_path
 
 
@@ -172,9 +175,10 @@ def _verdicts(data: dict) -> dict[str, str]:
 
 
 def test_report_on_hand_made_grid(grid: Path, tmp_path: Path) -> None:
-    agg = aggregate(grid)
+    agg = aggregate(grid, finished_only=True)
     arms = {a.arm: a for a in agg.arms}
-    assert set(arms) == {"anchor_align", "bc_baseline"} and agg.missing == ["anchor_only/seed0"]
+    assert set(arms) == {"anchor_align", "bc_baseline"} and agg.missing == ["anchor_only/seed0", "cotrain_ki/seed0"]
+    assert "cotrain_ki" in {a.arm for a in aggregate(grid).arms}  # without finished_only its suites count
     pro = arms["anchor_align"].metrics["eval/tabletop_pro/axis_mean"]
     assert (pro.mean, pro.n) == (pytest.approx(0.8), 3) and pro.std == pytest.approx(0.1)
     md, figs, data = build_report(grid)
@@ -200,6 +204,7 @@ def test_report_on_hand_made_grid(grid: Path, tmp_path: Path) -> None:
     assert data["warmups"]["entries"] == {"ab12": ["anchor_align/seed0", "anchor_align/seed1", "anchor_align/seed2",
                                                    "bc_baseline/seed0", "bc_baseline/seed1"], "cd34": ["bc_baseline/seed2"]}
     assert "6 of 6 runs came from 2 head warm-up(s)" in md and "| `cd34` | bc_baseline/seed2 |" in md
+    assert "6 finished runs in 2 arms" in md and "Not finished (no metrics.json yet): anchor_only/seed0, cotrain_ki/seed0." in md
     assert data["vqa_curves"]["bc_baseline"]["step"] == [0, 50]
     assert data["vqa_curves"]["bc_baseline"]["mean"] == pytest.approx([0.5, 0.05])
     assert set(figs) >= {"success_per_suite", "vqa_retention", "cka_per_layer", "alignment_vs_success", "cost_per_arm"}

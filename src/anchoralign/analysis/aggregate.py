@@ -154,12 +154,19 @@ def _stat(values: list[float]) -> Stat:
     )
 
 
-def aggregate(multirun_dir: str | Path, metrics: Iterable[str] | None = None) -> Aggregate:
-    """Group a multirun's jobs into arms and reduce every metric (``metrics``: fnmatch patterns)."""
+def aggregate(multirun_dir: str | Path, metrics: Iterable[str] | None = None,
+              finished_only: bool = False) -> Aggregate:
+    """Group a multirun's jobs into arms and reduce every metric (``metrics``: fnmatch patterns).
+    ``finished_only``: count only jobs that wrote their metrics.json (a training run's last file), so that a
+    run still evaluating itself is not read from the suites it has done so far; it is listed as missing."""
     root = Path(multirun_dir)
     jobs = [read_job(p) for p in find_jobs(root)]
-    with_metrics = [j for j in jobs if j.metrics]
-    missing = [str(j.path.relative_to(root)) for j in jobs if not j.metrics]
+
+    def counted(j: Job) -> bool:
+        return bool(j.metrics) and (not finished_only or (j.path / "metrics.json").is_file())
+
+    with_metrics = [j for j in jobs if counted(j)]
+    missing = [str(j.path.relative_to(root)) for j in jobs if not counted(j)]
     if not with_metrics:
         raise FileNotFoundError(f"no job under {root} has metrics.json or eval/*/results.json yet")
     patterns = list(metrics) if metrics else ["*"]

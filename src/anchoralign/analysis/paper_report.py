@@ -320,7 +320,7 @@ def build_report(dir: str | Path, claims: Sequence[Claim] = PAPER_CLAIMS, train_
                  title: str | None = None) -> tuple[str, dict[str, Any], dict[str, Any]]:
     """(report markdown, figures {stem: Figure}, data for report.json) of a multirun directory."""
     root = Path(dir)
-    agg = aggregate(root)
+    agg = aggregate(root, finished_only=True)  # a run still evaluating itself has only some suites
     add_cost(agg)
     arms = _order(agg.arms)
     verdicts = judge_all(claims, agg)
