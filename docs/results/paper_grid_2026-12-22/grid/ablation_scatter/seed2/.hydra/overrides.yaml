@@ -1,0 +1,4 @@
+- +experiment=ablation_scatter
+- seed=2
+- +sweep=paper
+- after_train.paper.workers=1

@@ -1,0 +1,4 @@
+- +experiment=ablation_shuffle
+- seed=2
+- +sweep=paper
+- after_train.paper.workers=1

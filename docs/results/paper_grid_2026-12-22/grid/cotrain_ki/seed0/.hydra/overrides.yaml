@@ -1,0 +1,4 @@
+- +experiment=cotrain_ki
+- seed=0
+- +sweep=paper
+- after_train.paper.workers=1
