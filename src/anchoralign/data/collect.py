@@ -49,8 +49,8 @@ CONFIG_KEYS = {"kind", "benchmark", "n_episodes", "n_scenes", "out", "seed", "im
                "max_tries", "heldout_fraction", "codec", "crf", "progress", "workers", "aim_noise", "dart_noise"}
 EPISODE_SEED_STRIDE = 1_000_003
 # DART's noise: only while the gripper goes to the grasp (ScriptedExpert.phase_name), where a policy's error
-# costs the grasp; correlated from step to step so that an offset persists long enough for the arm to reach
-# it (uncorrelated noise is mostly filtered out by the arm's own lag).
+# costs the grasp; correlated from step to step (AR(1)) so that an offset persists over several steps, as a
+# policy's own error does, instead of averaging out from one step to the next.
 DART_PHASES = ("approach", "descend")
 DART_CORRELATION = 0.9
 
