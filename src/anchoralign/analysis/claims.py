@@ -155,6 +155,8 @@ def claims_markdown(verdicts: Sequence[Verdict]) -> str:
 # ----------------------------------------------------------------------------- the paper's claims
 _PRO = "eval/tabletop_pro/axis_mean"  # LIBERO-PRO "Mean": unweighted mean over the perturbed axes
 _PLUS = "eval/tabletop_plus/axis_mean"  # LIBERO-Plus "Mean" over its seven axes
+_POS_SWAP = "eval/tabletop_pro/per_axis/position_swap/success_rate"
+_ROLLOUT_ALIGN = "paper/rollout_alignment/alignment_mean"  # on the tabletop_pro rollouts (paper_run)
 
 PAPER_CLAIMS: tuple[Claim, ...] = (
     Claim("full > BC on perturbed success (PRO)", "LIBERO-PRO mean 71.9 vs 61.0 (Tab. 1)", _PRO, "anchor_align",
@@ -175,7 +177,7 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
     Claim("full > Scatter (PRO)", "71.9 vs 63.3 (controls table)", _PRO, "anchor_align", b="ablation_scatter"),
     Claim("BC > frozen backbone (PRO)", "61.0 vs 43.1 (Tab. 1)", _PRO, "bc_baseline", b="frozen_backbone"),
     Claim("full > BC on position swap", "LIBERO-PRO pos. swap 22.6 vs 2.3 (Tab. 1)",
-          "eval/tabletop_pro/per_axis/position_swap/success_rate", "anchor_align", b="bc_baseline"),
+          _POS_SWAP, "anchor_align", b="bc_baseline"),
     Claim("full > BC on held-out target colour/shape", "pink mug: places 40 %, BC picks the green one in 90 % "
           "(real robot, Fig. real-world c)", "eval/tabletop_semantic/per_axis/heldout_target/success_rate",
           "anchor_align", b="bc_baseline"),
@@ -186,7 +188,7 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
     Claim("full retains more VQA than BC", "70 % vs 6 % retained (Fig. forgetting)", "vqa_retention_final",
           "anchor_align", b="bc_baseline"),
     Claim("alignment: full > BC (rollouts, PRO)", "78.4 % vs 16.8 % (Tab. alignment)",
-          "paper/rollout_alignment/alignment_mean", "anchor_align", b="bc_baseline"),
+          _ROLLOUT_ALIGN, "anchor_align", b="bc_baseline"),
     Claim("alignment predicts success for full (Pearson r > 0)", "r = +0.51 (BC −0.03) (Tab. alignment)",
           "paper/rollout_alignment/pearson_r", "anchor_align", kind="above", threshold=0.0, pct=False),
     Claim("CKA: full > BC (text tokens, mean over layers)", "0.91 vs 0.34 (App. CKA)", "paper/cka/mean",
@@ -200,12 +202,11 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
     Claim("co-training + KI below BC on perturbed success (PRO)", "43.8 vs 61.0 (Tab. 1)", _PRO, "bc_baseline",
           b="cotrain_ki"),
     Claim("alignment: full > co-training + KI (rollouts, PRO)", "78.4 % vs 14.3 % (Tab. alignment)",
-          "paper/rollout_alignment/alignment_mean", "anchor_align", b="cotrain_ki"),
+          _ROLLOUT_ALIGN, "anchor_align", b="cotrain_ki"),
     Claim("alignment: full > co-training (rollouts, PRO)", "co-trained VLAs are misaligned: MolmoAct, ChatVLA, "
-          "Magma (App. diagnostic table); co-training + KI 14.3 %", "paper/rollout_alignment/alignment_mean",
-          "anchor_align", b="cotrain"),
+          "Magma (App. diagnostic table); co-training + KI 14.3 %", _ROLLOUT_ALIGN, "anchor_align", b="cotrain"),
     Claim("full > co-training + KI on position swap", "LIBERO-PRO pos. swap 22.6 vs 0.0 (Tab. 1)",
-          "eval/tabletop_pro/per_axis/position_swap/success_rate", "anchor_align", b="cotrain_ki"),
+          _POS_SWAP, "anchor_align", b="cotrain_ki"),
     Claim("full costs less per step than co-training + KI", "1.64 vs 2.50 s/it (App. training cost)",
           "cost/s_per_step", "cotrain_ki", b="anchor_align", pct=False),
 )

@@ -62,7 +62,7 @@ class ExpertEpisode:
     seed: int
     success: bool
     states: np.ndarray  # [T, 8] proprio
-    actions: np.ndarray  # [T, 7] float32
+    actions: np.ndarray  # [T, 7] float32, the expert's (with dart_noise, not the noisy ones executed)
     images: dict[str, np.ndarray]  # camera -> [T, H, W, 3] uint8; empty with keep_images=False
 
 
