@@ -20,6 +20,7 @@ heldout_fraction: 0.1 # vqa: share of scenes in the held-out split
 workers: 2            # demos: expert processes (the parent encodes and writes); same dataset for any count
 aim_noise: 0.0        # demos: the expert first hovers off the target by N(0, this) m per axis, then corrects
 dart_noise: 0.0       # demos: DART, the approach and descent executed with noise of this std (m per step), labels the expert's
+regrasp_fraction: 0.0 # demos: this share of episodes starts after a planned miss beside the target (the expert reopens, retries)
 codec: av1            # av1 (libsvtav1, LeRobot's default) | h264 (libx264)
 crf: 20               # video quality (lower = better); LeRobot's default is 30
 progress: true

@@ -57,6 +57,9 @@ class FakeEnv:
 
 
 class FakeExpert:
+    rehearsing_miss = False  # ScriptedExpert's interface that run_expert_episode reads
+    regrasps = 0
+
     def __init__(self, env, **kwargs):
         self.env = env
 
@@ -231,9 +234,41 @@ def test_dart_executes_noise_on_the_way_to_the_grasp_and_labels_the_experts_corr
             collect_demos(n_episodes=1, out="/nonexistent/never-made", dart_noise=bad)
 
 
+@pytest.mark.mujoco
+def test_regrasp_demos_start_after_the_planned_miss_and_show_the_retry():
+    """regrasp_fraction: a chosen episode is recorded from the step after the planned miss' close: its first
+    action lifts with the gripper closed, the expert then opens, goes back and closes again; the steps
+    of the miss are not in it. The choice and the distance come from the episode's seed alone."""
+    from anchoralign.data.collect import MISS_RANGE, planned_miss, run_expert_episode
+
+    env = tabletop.TabletopEnv(tabletop.TabletopConfig(image_size=16, max_steps=150))
+    try:
+        clean = run_expert_episode(env, 0, keep_images=False)
+        ep = run_expert_episode(env, 0, keep_images=False, regrasp_fraction=1.0)
+    finally:
+        env.close()
+    assert clean.success and clean.regrasps == 0 and clean.skipped == 0
+    assert ep.success and ep.regrasps == 1
+    assert 20 < ep.skipped < 60  # approach, descent and close of the miss, not recorded
+    grip = ep.actions[:, 6]
+    assert grip[0] == 1.0  # the first recorded step lifts the (empty) gripper
+    changes = np.flatnonzero(np.diff(grip)).tolist()
+    assert len(changes) == 3 and changes[0] < 8  # reopen within a few steps, close again, release
+    assert grip[changes[0] + 1] == 0.0 and grip[changes[1] + 1] == 1.0
+    assert len(ep.states) == len(ep.actions) and ep.states[0, 6] < clean.states[0, 6]  # fingers closed, not open
+    assert not ep.images  # keep_images=False
+    d = [planned_miss(s, 0.25) for s in range(400)]
+    assert 0.18 < np.mean([v > 0 for v in d]) < 0.32
+    assert all(v == 0 or MISS_RANGE[0] <= v <= MISS_RANGE[1] for v in d)
+    assert d == [planned_miss(s, 0.25) for s in range(400)] and planned_miss(0, 0.0) == 0.0
+    for bad in (-0.1, 1.5, True):
+        with pytest.raises(CollectConfigError, match="regrasp_fraction is the share of episodes"):
+            collect_demos(n_episodes=1, out="/nonexistent/never-made", regrasp_fraction=bad)
+
+
 def test_aim_noise_is_refused_for_meta_world():
     from anchoralign.data.collect import run_collect
 
-    for key in ("aim_noise", "dart_noise"):
+    for key in ("aim_noise", "dart_noise", "regrasp_fraction"):
         with pytest.raises(CollectConfigError, match=f"{key} is the tabletop expert's.*Meta-World's experts have none"):
             run_collect({"benchmark": {"name": "metaworld"}, "n_episodes": 1, key: 0.02})

@@ -102,6 +102,43 @@ def test_aim_noise_hovers_off_target_then_corrects_and_still_succeeds(env):
         ScriptedExpert(env, aim_noise=-0.01)
 
 
+def test_a_planned_miss_closes_beside_the_target_then_the_expert_reopens_and_succeeds(env):
+    """miss: the first close is made `miss` beside the target across the finger-closing axis and leaves
+    the target on the table; the lift notices, the expert opens, rises, goes back and solves the scene on
+    its second grasp. Without miss the same scene is solved at the first grasp."""
+    obs = env.reset(0)
+    ex = ScriptedExpert(env, seed=0, miss=0.035)
+    target = env.object_pos(env.scene.target).copy()
+    phases, closed_at, success = [], None, False
+    for _ in range(150):
+        a = ex.act(obs)
+        phases.append(ex.phase_name)
+        if ex.phase_name == "close" and closed_at is None:
+            closed_at = env.eef_pos[:2].copy()
+        if ex.phase_name == "lift":
+            assert not ex.rehearsing_miss
+        obs, success, done, _ = env.step(a)
+        if done:
+            break
+    assert success and ex.regrasps == 1, (success, ex.regrasps)
+    # the close was made ~3.5 cm beside the target (the controller is within ~1 cm of its goal by then)
+    assert 0.025 < np.linalg.norm(closed_at - target[:2]) < 0.045
+    reopen = phases.index("reopen")
+    assert phases[reopen - 1] == "lift" and "approach" in phases[reopen:]
+    assert phases.count("close") >= 2 * 8  # two closes of the full budget
+    # a clean expert on the same scene never reopens
+    obs = env.reset(0)
+    clean = ScriptedExpert(env, seed=0)
+    for _ in range(150):
+        obs, success, done, _ = env.step(clean.act(obs))
+        assert clean.phase_name != "reopen" and not clean.rehearsing_miss
+        if done:
+            break
+    assert success and clean.regrasps == 0
+    with pytest.raises(ValueError, match="miss is a distance"):
+        ScriptedExpert(env, miss=-0.01)
+
+
 def test_an_episode_does_not_depend_on_the_episodes_the_env_ran_before():
     """Demos are collected by several processes, each running the episodes it is handed in turn: an
     episode must come out bit-identical whatever ran before it in that env. (A parked slot kept the last

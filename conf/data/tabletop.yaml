@@ -50,3 +50,6 @@ collect:                   # used only when root holds no dataset (one collected
   # > 0: DART, the expert's approach and descent executed with correlated noise of this std (m per step)
   # and labelled with the expert's own correcting action (data/collect.py); 0: the expert's actions
   dart_noise: 0.0
+  # > 0: this share of the demos starts just after the expert closed beside the target on purpose, and
+  # shows it reopening and going back (data/collect.py, "Re-grasp demos"); the miss itself is not recorded
+  regrasp_fraction: 0.0

@@ -19,6 +19,14 @@ correlated Gaussian noise of std sigma metres of the controller's goal per step 
 the object drops it and the episode is discarded); the recorded label is always the expert's own
 action at the state reached, which corrects the drift. The noise is drawn from the episode's seed.
 
+Re-grasp demos (`regrasp_fraction`): in that fraction of the episodes (drawn from each one's seed) the
+expert first closes beside the target on purpose (`ScriptedExpert(miss=...)`, a distance drawn from
+`MISS_RANGE`), and the episode is recorded from the step after that close: the demo starts with the
+gripper closed on nothing beside the target and shows the expert noticing, reopening, going back and
+finishing the task. The planned miss itself is never recorded, so no policy learns to miss; what it
+learns is what to do after its own miss (a VLA whose locator is 2-3 cm off closes beside the target,
+and clean demos show nothing after a close but a lift with the object in hand).
+
 Meta-World demos (`collect_metaworld_demos`): episode i runs task i mod T on training goal ⌊i / T⌋
 (mod 50) with the task's `metaworld.policies` expert; only successful episodes are written. Actions
 and proprio are in the project convention (`sim/metaworld/env.py`), so the same DataModule and
@@ -46,13 +54,18 @@ SUMMARY_FILE = "collect_summary.json"
 KINDS = ("demos", "vqa")
 # Keys `conf/collect.yaml` defines; anything else (e.g. added with `+key=`) is a typo.
 CONFIG_KEYS = {"kind", "benchmark", "n_episodes", "n_scenes", "out", "seed", "image_size", "overwrite", "max_steps",
-               "max_tries", "heldout_fraction", "codec", "crf", "progress", "workers", "aim_noise", "dart_noise"}
+               "max_tries", "heldout_fraction", "codec", "crf", "progress", "workers", "aim_noise", "dart_noise",
+               "regrasp_fraction"}
 EPISODE_SEED_STRIDE = 1_000_003
 # DART's noise: only while the gripper goes to the grasp (ScriptedExpert.phase_name), where a policy's error
 # costs the grasp; correlated from step to step (AR(1)) so that an offset persists over several steps, as a
 # policy's own error does, instead of averaging out from one step to the next.
 DART_PHASES = ("approach", "descend")
 DART_CORRELATION = 0.9
+# The planned miss' distance beside the target, across the finger-closing axis (m). On the expert alone
+# (first 12 episode seeds): at 0.02 the close still grasps 9 of 12 (it centres the object), at 0.035 it
+# misses 9 of 12; policies that fail here close 1.5-3 cm beside their target.
+MISS_RANGE = (0.025, 0.04)
 
 
 @dataclass
@@ -64,30 +77,46 @@ class ExpertEpisode:
     states: np.ndarray  # [T, 8] proprio
     actions: np.ndarray  # [T, 7] float32, the expert's (with dart_noise, not the noisy ones executed)
     images: dict[str, np.ndarray]  # camera -> [T, H, W, 3] uint8; empty with keep_images=False
+    regrasps: int = 0  # times the expert reopened and went back for the target
+    skipped: int = 0  # steps of a planned miss run before the recording starts (not in the arrays)
+
+
+def planned_miss(ep_seed: int, regrasp_fraction: float) -> float:
+    """The distance the expert closes beside the target first in episode `ep_seed` (0: no planned miss)."""
+    if regrasp_fraction <= 0:
+        return 0.0
+    rng = np.random.default_rng([int(ep_seed), 0x6E6A])  # its own stream: the other draws stay as they were
+    chosen, d = rng.random() < regrasp_fraction, rng.uniform(*MISS_RANGE)
+    return float(d) if chosen else 0.0
 
 
 def run_expert_episode(env, ep_seed: int, keep_images: bool = True, aim_noise: float = 0.0,
-                       dart_noise: float = 0.0) -> ExpertEpisode:
+                       dart_noise: float = 0.0, regrasp_fraction: float = 0.0) -> ExpertEpisode:
     """Reset `env` (a TabletopEnv) to `ep_seed` and let the scripted expert act until the episode ends
     (`aim_noise`: ScriptedExpert's off-target first hover point; `dart_noise`: DART's executed noise, m per
-    step, the module docstring; both drawn from the episode's seed). `actions` are the expert's labels."""
+    step; `regrasp_fraction`: the chance of a planned miss, recorded from the step after it; the module
+    docstring; all drawn from the episode's seed). `actions` are the expert's labels."""
     from anchoralign.sim.tabletop import ScriptedExpert
     from anchoralign.sim.tabletop.expert import POS_UNIT
 
     obs = env.reset(ep_seed)
-    expert = ScriptedExpert(env, aim_noise=aim_noise, seed=ep_seed)
+    expert = ScriptedExpert(env, aim_noise=aim_noise, seed=ep_seed, miss=planned_miss(ep_seed, regrasp_fraction))
     # its own stream (not the expert's aim draw), so dart_noise=0 leaves every other draw as it was
     rng = np.random.default_rng([int(ep_seed), 0xDA27])
     drift = np.zeros(3)
     imgs: dict[str, list[np.ndarray]] = {c: [] for c in env.cfg.cameras} if keep_images else {}
     states, actions = [], []
     success = done = False
+    skipped = 0
     while not done:
         a = np.asarray(expert.act(obs), dtype=np.float32)
-        for c in imgs:
-            imgs[c].append(obs.images[c])
-        states.append(obs.proprio)
-        actions.append(a)
+        if expert.rehearsing_miss:  # the planned miss (this action included) is not recorded
+            skipped += 1
+        else:
+            for c in imgs:
+                imgs[c].append(obs.images[c])
+            states.append(obs.proprio)
+            actions.append(a)
         executed = a
         if dart_noise > 0 and expert.phase_name in DART_PHASES:
             rho = DART_CORRELATION
@@ -95,8 +124,11 @@ def run_expert_episode(env, ep_seed: int, keep_images: bool = True, aim_noise: f
             executed = a.copy()
             executed[:3] = np.clip(a[:3] + drift / POS_UNIT, -1.0, 1.0)
         obs, success, done, _ = env.step(executed)
+    if not actions:  # the horizon ended during the planned miss: nothing to record
+        return ExpertEpisode(int(ep_seed), False, np.zeros((0, len(obs.proprio)), np.float32),
+                             np.zeros((0, 7), np.float32), {}, expert.regrasps, skipped)
     return ExpertEpisode(int(ep_seed), bool(success), np.stack(states), np.stack(actions),
-                         {c: np.stack(v) for c, v in imgs.items()})
+                         {c: np.stack(v) for c, v in imgs.items()}, expert.regrasps, skipped)
 
 
 class CollectConfigError(ValueError):
@@ -120,9 +152,12 @@ class CollectSummary:
     mean_episode_length: float = 0.0
     aim_noise: float = 0.0  # the expert's hover offset (m per axis; 0: straight to the target)
     dart_noise: float = 0.0  # DART's executed noise (m per step; 0: the expert's own actions are executed)
+    regrasp_fraction: float = 0.0  # the share of episodes with a planned miss, recorded from after it
+    regrasp_episodes: int = 0  # kept episodes in which the expert reopened and went back (planned or not)
 
     def table(self) -> str:
         rows = [("episodes tried", self.episodes_tried), ("episodes kept", self.episodes_kept),
+                ("kept with a re-grasp", self.regrasp_episodes),
                 ("expert success rate", f"{self.expert_success_rate:.1%}"), ("frames", self.frames),
                 ("mean episode length", f"{self.mean_episode_length:.1f}"),
                 ("env steps/s (2 cameras)", f"{self.env_steps_per_s:.1f}"),
@@ -214,13 +249,14 @@ def _episodes_in_order(env, seeds, workers: int, image_size: int, max_steps: int
 def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
                   overwrite: bool = False, max_steps: int = 150, max_tries: int | None = None,
                   codec: str = "av1", crf: int = 20, progress: bool = True, workers: int = 1,
-                  aim_noise: float = 0.0, dart_noise: float = 0.0) -> CollectSummary:
+                  aim_noise: float = 0.0, dart_noise: float = 0.0, regrasp_fraction: float = 0.0) -> CollectSummary:
     """Run the scripted expert and write its successful episodes as a LeRobot v3.0 dataset.
 
     `workers` > 1 runs the expert in that many processes (the parent encodes and writes); the kept
     episodes are the first `n_episodes` successes in seed order either way. `aim_noise` (m, per axis):
     the expert first hovers off the target by that much and corrects (sim/tabletop/expert.py).
-    `dart_noise` (m per step): DART's noise on the executed approach and descent, labels clean (above)."""
+    `dart_noise` (m per step): DART's noise on the executed approach and descent, labels clean (above).
+    `regrasp_fraction`: the share of episodes recorded after a planned miss (above)."""
     n_episodes = _positive_int("n_episodes", n_episodes)
     workers = _positive_int("workers", workers)
     image_size = _positive_int("image_size", image_size)
@@ -236,6 +272,10 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
     if isinstance(dart_noise, bool) or not isinstance(dart_noise, (int, float)) or not 0 <= dart_noise <= 0.05:
         raise CollectConfigError(f"dart_noise is the std of DART's executed noise in metres per step, 0 to 0.05; "
                                  f"got {dart_noise!r}: set e.g. dart_noise=0.01")
+    if (isinstance(regrasp_fraction, bool) or not isinstance(regrasp_fraction, (int, float))
+            or not 0 <= regrasp_fraction <= 1):
+        raise CollectConfigError(f"regrasp_fraction is the share of episodes recorded after a planned miss, 0 to 1; "
+                                 f"got {regrasp_fraction!r}: set e.g. regrasp_fraction=0.25")
     path = check_output_dir(out, overwrite)
 
     # Heavy imports only now: bad input above fails in milliseconds.
@@ -250,7 +290,7 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
     # with worker processes the parent only encodes and writes: no simulator (or GL context) here
     env = TabletopEnv(env_cfg) if workers == 1 else None
     cams = {IMAGE_PREFIX + c: (image_size, image_size) for c in env_cfg.cameras}
-    tried = kept = steps = frames = 0
+    tried = kept = steps = frames = regrasped = 0
     sim_time = 0.0
     kept_seeds: list[int] = []
     seeds = (seed * EPISODE_SEED_STRIDE + k for k in range(max_tries))
@@ -258,16 +298,18 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
         with LeRobotWriter(path, cams, fps=env_cfg.control_freq, codec=codec, crf=crf, overwrite=overwrite) as w, \
                 tqdm(total=n_episodes, desc="collect demos", unit="ep", disable=not progress) as bar:
             t0 = time.perf_counter()
-            expert = {"aim_noise": float(aim_noise), "dart_noise": float(dart_noise)}
+            expert = {"aim_noise": float(aim_noise), "dart_noise": float(dart_noise),
+                      "regrasp_fraction": float(regrasp_fraction)}
             for ep_seed, ep, instruction in _episodes_in_order(env, seeds, workers, image_size, max_steps, expert):
                 tried += 1
-                steps += len(ep.actions)
+                steps += len(ep.actions) + ep.skipped
                 sim_time += time.perf_counter() - t0
                 if ep.success:
                     w.add_episode(instruction, ep.states, ep.actions,
                                   {IMAGE_PREFIX + c: v for c, v in ep.images.items()})
                     kept += 1
                     frames += len(ep.actions)
+                    regrasped += ep.regrasps > 0
                     kept_seeds.append(ep_seed)
                     bar.update(1)
                 bar.set_postfix(tried=tried, success=f"{kept / tried:.0%}")
@@ -286,7 +328,7 @@ def collect_demos(n_episodes: int = 100, out: str | Path | None = None, seed: in
         expert_success_rate=kept / tried, frames=frames, wall_time_s=time.perf_counter() - t_start,
         env_steps=steps, env_steps_per_s=steps / max(sim_time, 1e-9), seed=int(seed), image_size=image_size,
         kept_seeds=kept_seeds, mean_episode_length=frames / kept, aim_noise=float(aim_noise),
-        dart_noise=float(dart_noise))
+        dart_noise=float(dart_noise), regrasp_fraction=float(regrasp_fraction), regrasp_episodes=regrasped)
     (path / SUMMARY_FILE).write_text(json.dumps(asdict(summary), indent=2))
     return summary
 
@@ -399,7 +441,7 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
         raise CollectConfigError(f"benchmark={name!r}: demos come from benchmark=tabletop (the embedded world) "
                                  "or benchmark=metaworld (Meta-World's scripted experts)")
     if name == "metaworld":
-        for key in ("aim_noise", "dart_noise"):
+        for key in ("aim_noise", "dart_noise", "regrasp_fraction"):
             if cfg.get(key):
                 raise CollectConfigError(f"{key} is the tabletop expert's (sim/tabletop/expert.py, data/collect.py): "
                                          f"Meta-World's experts have none; drop {key}")
@@ -420,7 +462,8 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
                           max_steps=cfg.get("max_steps", 150), max_tries=cfg.get("max_tries"),
                           codec=cfg.get("codec", "av1"), crf=cfg.get("crf", 20),
                           progress=bool(cfg.get("progress", True)), workers=cfg.get("workers", 1),
-                          aim_noise=cfg.get("aim_noise", 0.0), dart_noise=cfg.get("dart_noise", 0.0))
+                          aim_noise=cfg.get("aim_noise", 0.0), dart_noise=cfg.get("dart_noise", 0.0),
+                          regrasp_fraction=cfg.get("regrasp_fraction", 0.0))
         print(s.table())
         return s
     if kind == "vqa":

@@ -151,7 +151,7 @@ class AnchorAlignDataModule(pl.LightningDataModule):
     # ------------------------------------------------------------------ hooks
     # collect_demos options that change what the demos are; a dataset collected with other values is stale.
     # Each maps to the summary's value when it lacks the key (a dataset from before the option existed).
-    RECIPE_KEYS = {"seed": 0, "image_size": None, "aim_noise": 0.0, "dart_noise": 0.0}
+    RECIPE_KEYS = {"seed": 0, "image_size": None, "aim_noise": 0.0, "dart_noise": 0.0, "regrasp_fraction": 0.0}
 
     def prepare_data(self) -> None:
         if self.collect_kwargs is None:

@@ -11,6 +11,14 @@ offset, and on reaching it corrects to above the true target before descending. 
 the target's position from pixels arrives off by its perception error (a few cm here) and descends
 there; clean demos never show it a gripper hovering off the target, so it never learns to correct.
 These demos do: the correction is labelled by the expert, and the wrist camera sees the offset.
+
+Re-grasp: when the lift finds the target still on the table (the close missed it or it slipped out),
+the expert opens, rises to the hover height and starts again from the approach (`MAX_REGRASPS`
+times at most). `miss` (m) rehearses that: the first descent goes `miss` beside the target,
+across the finger-closing axis (where closing fingers pass the object by rather than centre it),
+so the close misses; `rehearsing_miss` is true until that close is over. A policy closes beside its
+target when its locator is a couple of centimetres off, and demos that never miss never show it what
+to do next; the steps after the planned miss do (data/collect.py records from there).
 """
 
 from __future__ import annotations
@@ -29,9 +37,16 @@ CARRY_Z = TABLE_TOP_Z + 0.15
 MUG_CLEAR = 0.9  # rad between the finger-closing axis and the mug handle
 CARRY_SPEED = 0.7  # translation action limit while holding the object (fast carries let it slip)
 ROT_SPEED = 0.6  # rotation action limit
-PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+# "reopen" follows a lift that left the target on the table; it hands back to "approach"
+PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat", "reopen")
+MAX_REGRASPS = 2  # attempts after the first; the episode's horizon ends it anyway
+# The lift has missed once the hand is this far above the grip height and the target's bottom has not
+# left the table by LIFTED: a held object rises with the hand at once.
+MISS_CHECK_RISE = 0.03
+LIFTED = 0.01
 AIM_BUDGET = 20  # extra approach steps for the correction when aim_noise > 0
-BUDGET = {"approach": 30, "descend": 20, "close": 8, "lift": 20, "carry": 30, "lower": 20, "release": 6, "retreat": 200}
+BUDGET = {"approach": 30, "descend": 20, "close": 8, "lift": 20, "carry": 30, "lower": 20, "release": 6, "retreat": 200,
+          "reopen": 15}
 
 
 def _wrap(a: float, period: float) -> float:
@@ -60,21 +75,33 @@ class ScriptedExpert:
 
     chunk_size = 1
 
-    def __init__(self, env, pos_gain: float = 1.0, rot_gain: float = 1.0, aim_noise: float = 0.0, seed: int = 0):
+    def __init__(self, env, pos_gain: float = 1.0, rot_gain: float = 1.0, aim_noise: float = 0.0, seed: int = 0,
+                 miss: float = 0.0):
         if not aim_noise >= 0:
             raise ValueError(f"ScriptedExpert: aim_noise is a distance in metres >= 0, got {aim_noise}")
+        if not miss >= 0:
+            raise ValueError(f"ScriptedExpert: miss is a distance in metres >= 0, got {miss}")
         self.env = env
         self.pos_gain, self.rot_gain = pos_gain, rot_gain
-        self.aim_noise, self.seed = float(aim_noise), int(seed)
+        self.aim_noise, self.seed, self.miss = float(aim_noise), int(seed), float(miss)
         self.reset()
 
     def reset(self) -> None:
         self.phase = 0
         self.phase_steps = 0
+        self.regrasps = 0  # times the expert reopened after a lift that left the target behind
         self._yaw: float | None = None
         # the approach's first hover point is off the target by this much (x, y), until reached
         rng = np.random.default_rng(self.seed)
         self._aim = rng.normal(0.0, self.aim_noise, 2) if self.aim_noise > 0 else np.zeros(2)
+        # the planned miss' side of the closing axis (its own stream: aim_noise's draw stays as it was)
+        self._miss_sign = 1.0 if np.random.default_rng([self.seed, 0x3155]).random() < 0.5 else -1.0
+        self._rest_z: float | None = None  # the target's centre height when the close began
+
+    @property
+    def rehearsing_miss(self) -> bool:
+        """True from the start until the planned miss' close is over (always false with miss=0)."""
+        return self.miss > 0 and self.regrasps == 0 and PHASES[self.phase] in ("approach", "descend", "close")
 
     @property
     def phase_name(self) -> str:
@@ -98,8 +125,14 @@ class ScriptedExpert:
             return cur + _wrap(obj_yaw - cur, math.pi / 2)
         return cur
 
+    def _left_behind(self, opos: np.ndarray, eef: np.ndarray, grasp_h: float) -> bool:
+        """The hand has risen from the close but the target has not left the table: the grasp missed
+        (or the object slipped out), and a re-grasp is still allowed."""
+        return (self._rest_z is not None and opos[2] - self._rest_z < LIFTED
+                and eef[2] > TABLE_TOP_Z + grasp_h + MISS_CHECK_RISE and self.regrasps < MAX_REGRASPS)
+
     def _advance(self) -> None:
-        self.phase = min(self.phase + 1, len(PHASES) - 1)
+        self.phase += 1  # never past "retreat" (act() does not advance from it)
         self.phase_steps = 0
 
     def act(self, obs=None) -> np.ndarray:
@@ -118,6 +151,10 @@ class ScriptedExpert:
 
         while True:
             name = PHASES[self.phase]
+            if name in ("lift", "carry") and self._left_behind(opos, eef, grasp_h):
+                self.phase, self.phase_steps = PHASES.index("reopen"), 0
+                self.regrasps += 1
+                continue
             grip = 1.0 if name in ("close", "lift", "carry", "lower") else 0.0
             if name == "approach":
                 goal = np.array([opos[0] + self._aim[0], opos[1] + self._aim[1], HOVER_Z])
@@ -125,12 +162,16 @@ class ScriptedExpert:
                 if done and self._aim.any():  # at the off-target hover point: now correct to the target
                     self._aim = np.zeros(2)
                     continue
-            elif name == "descend":
+            elif name in ("descend", "close"):
                 goal = np.array([opos[0], opos[1], TABLE_TOP_Z + grasp_h])
-                done = np.linalg.norm(goal - eef) < 0.008
-            elif name == "close":
-                goal = np.array([opos[0], opos[1], TABLE_TOP_Z + grasp_h])
-                done = self.phase_steps >= BUDGET["close"]
+                if self.rehearsing_miss:  # beside the target, across the finger-closing axis
+                    goal[:2] += self.miss * self._miss_sign * np.array([-math.sin(self._yaw), math.cos(self._yaw)])
+                if name == "descend":
+                    done = np.linalg.norm(goal - eef) < 0.008
+                else:
+                    if self.phase_steps == 0:
+                        self._rest_z = float(opos[2])
+                    done = self.phase_steps >= BUDGET["close"]
             elif name == "lift":
                 goal = np.array([eef[0], eef[1], CARRY_Z])
                 done = abs(goal[2] - eef[2]) < 0.02
@@ -143,14 +184,20 @@ class ScriptedExpert:
             elif name == "release":
                 goal = eef.copy()
                 done = self.phase_steps >= BUDGET["release"]
-            else:  # retreat
+            elif name == "reopen":  # open and rise clear of the objects, then approach again
+                goal = np.array([eef[0], eef[1], HOVER_Z])
+                if abs(goal[2] - eef[2]) < 0.03 or self.phase_steps >= BUDGET["reopen"]:
+                    self.phase, self.phase_steps = 0, 0
+                    self._yaw = self._grasp_yaw()  # the target may have turned
+                    continue
+                done = False
+            else:  # retreat: the last phase
                 goal = np.array([eef[0], eef[1], CARRY_Z])
                 done = False
             budget = BUDGET[name] + (AIM_BUDGET if name == "approach" and self.aim_noise > 0 else 0)
-            if done or self.phase_steps >= budget:
-                if self.phase < len(PHASES) - 1:
-                    self._advance()
-                    continue
+            if (done or self.phase_steps >= budget) and name not in ("retreat", "reopen"):
+                self._advance()
+                continue
             break
         self.phase_steps += 1
         a = np.zeros(7, dtype=np.float32)
