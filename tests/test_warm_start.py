@@ -65,6 +65,11 @@ def test_the_key_follows_what_the_warmup_reads_and_nothing_else(dataset, tmp_pat
     # a policy flag that changes the forward pass without a weight
     flag = composed(small(dataset, tmp_path, ["policy.use_proprio=false"]))
     assert key_of(flag, *built(flag)) != k
+    # ... but not Knowledge Insulation's: a stop-gradient and FAST rows the warm-up never feeds (the KI arm
+    # shares the seed's warm-up); the FAST rows exist and are not hashed
+    ki = composed(small(dataset, tmp_path, ["+policy.insulate_action_head=true", "+policy.action_tokens=16"]))
+    kp, kdm = built(ki)
+    assert kp.action_token_rows is not None and kp.insulate_action_head and key_of(ki, kp, kdm) == k
     # the data: the split (another split seed), not the shuffling seed (which only finetuning's batches follow)
     split = composed(small(dataset, tmp_path, ["data.split_seed=5"]))
     assert key_of(split, *built(split)) != k

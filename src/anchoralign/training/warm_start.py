@@ -21,6 +21,11 @@ everything the warm-up reads:
   So the frozen arm, the LoRA arms and the full-finetuning arm of a seed share one warm-up (their heads
   are drawn alike: models/policy.build_policy), and so do grid seeds that differ only in LoRA's A
   (`warmup_seed` fixed: conf/train.yaml);
+- not Knowledge Insulation's two policy flags (`AFTER_WARMUP_POLICY_KEYS`): its stop-gradient changes no
+  value of the forward pass and the warm-up trains no backbone weight it could stop, and its FAST rows
+  are only read when FAST tokens are fed, which the warm-up never does. So the co-training + KI arm shares
+  its seed's warm-up (it made its own before: 2,602 s that came out identical to the shared one, the
+  same held-out locator error and warm-up val L_action, on the paper grid of docs/results/);
 - the data: the train and val episodes (their instructions, actions and states), the normalisation,
   the files under the dataset root (relative path and size; images are not read), the rollout view's
   crop, image size, cameras and the world the locator's scenes come from;
@@ -65,6 +70,8 @@ STATE_FILE = "state.safetensors"
 ENTRY_FILE = "entry.json"
 EPISODE_GROUNDING = "episode_grounding"  # the tensor name of the locator's per-episode answers
 CONFIG_KEYS = ("backbone", "action_head", "policy")  # run-config subtrees in the key
+# policy flags that only act after the warm-up, whatever LoRA does (module doc): left out of the key
+AFTER_WARMUP_POLICY_KEYS = ("insulate_action_head", "action_tokens")
 
 
 def warmed_modules(policy) -> dict[str, nn.Module]:
@@ -151,6 +158,8 @@ def data_digest(datamodule) -> str:
 def warm_start_key(policy, datamodule, warmup_config: Mapping[str, Any], run_config: Mapping[str, Any] | None) -> dict[str, str]:
     """The key's parts (hex digests) and `key`, their joint digest (module doc)."""
     subtrees = {k: (run_config or {}).get(k) for k in CONFIG_KEYS}
+    if isinstance(subtrees["policy"], Mapping):
+        subtrees["policy"] = {k: v for k, v in subtrees["policy"].items() if k not in AFTER_WARMUP_POLICY_KEYS}
     if lora_is_inert(policy):  # what trains after the warm-up does not change it (module doc)
         drop = {"backbone": "lora", "policy": "finetune"}
         subtrees = {k: ({kk: vv for kk, vv in v.items() if kk != drop.get(k)} if isinstance(v, Mapping) else v)
