@@ -13,9 +13,10 @@
 # report's short label); tests/test_paper_grid.py checks every listed arm composes.
 grid_name: grid
 skip_if_done: true
-# One head warm-up for the whole grid but cotrain_ki (whose FAST rows change the backbone): every seed
-# starts finetuning from the same head, split and warm-up (training/warm_start.py: inert LoRA is keyed
-# as none, so the frozen arm shares it too). That is ~8 warm-ups fewer, the difference between hours
+# One head warm-up for the whole grid: every seed starts finetuning from the same head, split and
+# warm-up (training/warm_start.py: inert LoRA is keyed as none, so the frozen arm shares it too, and
+# KI's stop-gradient and FAST rows, which the warm-up never reads, are left out of the key, so cotrain_ki
+# does). That is ~8 warm-ups fewer, the difference between hours
 # and a day here; the spread over seeds is then finetuning's alone (LoRA's A, batch order, augmentation),
 # which the report says. warmup_seed='${seed}' gives every seed its own warm-up (a cluster's choice).
 warmup_seed: 0
