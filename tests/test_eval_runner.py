@@ -284,7 +284,33 @@ def test_tabletop_progress_tells_a_standing_arm_from_the_expert():
     e, z = expert[0].record, still[0].record
     assert e.success and e.progress["reached"] and e.progress["touched"] and e.progress["lifted"]
     assert not e.progress["wrong_object"] and e.progress["min_target_dist"] < 0.04
+    assert not e.progress["regrasped"] and not z.progress["regrasped"]  # one close; none
     assert not z.success and not z.progress["reached"] and not z.progress["lifted"] and z.progress["min_target_dist"] > 0.05
+
+
+@pytest.mark.mujoco
+def test_regrasped_counts_a_second_close_of_the_gripper():
+    """`regrasped` turns true when the gripper command closes a second time after opening, not while it
+    stays closed, and a new episode starts it false again."""
+    from anchoralign.sim.perturbations.tabletop import TabletopEvalConfig, TabletopEvalEnv
+
+    env = TabletopEvalEnv(TabletopEvalConfig(image_size=16))
+    still = np.zeros(7, np.float32)
+    closed = still.copy()
+    closed[6] = 1.0
+    try:
+        env.reset_episode(EpisodeSpec("tabletop", "clean", 0, 0, 0))
+        seen = []
+        for a in [closed] * 3 + [still] * 2 + [closed] * 2:
+            env.step(a)
+            seen.append(env.progress["regrasped"])
+        assert seen == [False] * 5 + [True] * 2
+        env.reset_episode(EpisodeSpec("tabletop", "clean", 0, 1, 0))
+        for a in [still, closed, closed, closed]:
+            env.step(a)
+        assert not env.progress["regrasped"]
+    finally:
+        env.close()
 
 
 @pytest.mark.slow

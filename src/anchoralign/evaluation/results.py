@@ -36,7 +36,7 @@ class EpisodeRecord:
     alignment: float | None = None  # fraction of queried steps whose diagnostic word matched the action
     wall_s: float = 0.0
     # the env's `progress` at the episode's end, where it has one (tabletop: reached / touched /
-    # lifted / wrong_object flags and min_target_dist): how far a failing episode got
+    # lifted / wrong_object / regrasped flags and min_target_dist): how far a failing episode got
     progress: dict[str, Any] = field(default_factory=dict)
 
     @property

@@ -26,7 +26,10 @@ WORKSPACE_PIVOT = (0.0, 0.0, 0.7)  # like LIBERO's: workspace centre, 10 cm belo
 # stops says which part holds it back (never near the target: perception; near it but no lift: control).
 REACH_RADIUS = 0.04  # m: gripper centre within 4 cm of the target's centre
 LIFT_HEIGHT = 0.03  # m: the target rose 3 cm above where it stood
-STAGES = ("reached", "touched", "lifted", "wrong_object")
+# regrasped: the gripper was commanded closed a second time after opening (a policy that retries after
+# a close that missed; the expert's re-grasp, data/collect.py "Re-grasp demos")
+STAGES = ("reached", "touched", "lifted", "wrong_object", "regrasped")
+GRIP_CLOSED = 0.5  # gripper command above this closes (the action convention: 1 = closed)
 
 
 @dataclass
@@ -138,6 +141,7 @@ class TabletopEvalEnv:
         self.scene, self.clean_scene = scene, clean
         self._t = 0
         self._stages = dict.fromkeys(STAGES, False)
+        self._closes, self._grip_closed = 0, False
         self._min_dist = float("inf")
         self._target_z0 = float(env.object_pos(scene.target)[2])
         self._track_stages()
@@ -172,6 +176,10 @@ class TabletopEvalEnv:
     def step(self, action) -> tuple[Any, bool, bool]:
         obs, success, done, _ = self.base_env.step(action)
         self._t += 1
+        closed = float(np.asarray(action).reshape(-1)[6]) > GRIP_CLOSED
+        self._closes += closed and not self._grip_closed
+        self._grip_closed = closed
+        self._stages["regrasped"] = self._closes >= 2
         self._track_stages()
         return self._post(obs), bool(success), bool(done)
 
