@@ -1,4 +1,4 @@
-# python collect.py [kind=demos|vqa] [n_episodes=200] [out=PATH] [seed=0] [overwrite=true]
+# python collect.py [kind=demos|vqa] [n_episodes=300] [out=PATH] [seed=0] [overwrite=true]
 # Demos: the scripted expert's successful episodes as a LeRobot v3.0 dataset (+ collect_summary.json).
 # VQA: python collect.py kind=vqa n_scenes=2000 out=PATH  (the tiny VLM's pretraining corpus).
 # Meta-World: python collect.py benchmark=metaworld n_episodes=50 out=PATH
@@ -8,7 +8,7 @@ defaults:
   - _self_
 
 kind: demos
-n_episodes: 200       # successful episodes to keep (demos); = data/tabletop.yaml's (see there why 200)
+n_episodes: 300       # successful episodes to keep (demos); = data/tabletop.yaml's (see there why 300)
 n_scenes: 2000        # scenes to render (vqa)
 out: null             # null: <checkout>/data/tabletop (demos) or <checkout>/data/vqa (vqa)
 seed: 0

@@ -38,8 +38,9 @@ collect:                   # used only when root holds no dataset (one collected
   # BC with the true object positions reaches 76 % on `tabletop` from 50 demos, 90 % from 100
   # (python -m experiments.privileged_bc): 50 would cap any policy below the 80 % target. The default
   # recipe from 200: 84/100 at benchmark seed 1 where 100 gave 70/100 (chosen there), 70/100 at seed 2
-  # where 100 gave 60/100 (experiments/README.md, "grasp_trace")
-  n_episodes: 200
+  # where 100 gave 60/100 (experiments/README.md, "grasp_trace"); from 300: 90 and 79/100 at benchmark
+  # seeds 1 and 2 where 200 gave 73 and 61/100 on the deterministic demos (chosen there; "300 demos")
+  n_episodes: 300
   seed: 0
   image_size: 128          # = the tiny VLM's input size
   workers: 2               # expert processes
