@@ -207,3 +207,27 @@ def test_a_warmup_another_process_is_computing_is_waited_for_not_recomputed(data
     assert holds.read(store.root / f".{other['key']}.computing")["pid"] == holds.me()["pid"]
     store.release(other["key"])
     assert not (store.root / f".{other['key']}.computing").exists()
+
+
+def test_the_collections_summary_is_not_part_of_the_data_key(dataset, tmp_path):
+    """The same demos collected in another clone, or on a busier machine, load the same warm-up: the summary
+    records the output path and the wall time (a 3,037- and a 3,038-byte summary of one dataset missed)."""
+    import shutil
+
+    from anchoralign.data.collect import SUMMARY_FILE
+    from anchoralign.training.warm_start import data_digest
+
+    def digest(root):
+        dm = instantiate(composed(small(root, tmp_path)).data)
+        dm.setup("fit")
+        return data_digest(dm)
+
+    a, b = tmp_path / "clone_a" / "tiny", tmp_path / "clone_b" / "tiny"
+    for root, summary in ((a, {"out": str(a), "wall_time_s": 522.7}), (b, {"out": str(b) + "-longer", "wall_time_s": 945.78})):
+        shutil.copytree(dataset, root)
+        (root / SUMMARY_FILE).write_text(json.dumps(summary))
+    assert (a / SUMMARY_FILE).stat().st_size != (b / SUMMARY_FILE).stat().st_size
+    assert digest(a) == digest(b)
+    # what the dataset holds still counts: another file under the root changes the key
+    (b / "meta" / "extra.json").write_text("{}")
+    assert digest(a) != digest(b)

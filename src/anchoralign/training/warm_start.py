@@ -27,7 +27,8 @@ everything the warm-up reads:
   its seed's warm-up (it made its own before: 2,602 s that came out identical to the shared one, the
   same held-out locator error and warm-up val L_action, on the paper grid of docs/results/);
 - the data: the train and val episodes (their instructions, actions and states), the normalisation,
-  the files under the dataset root (relative path and size; images are not read), the rollout view's
+  the files under the dataset root (relative path and size; images are not read; not the collection's
+  `collect_summary.json`, which records where and how fast it ran), the rollout view's
   crop, image size, cameras and the world the locator's scenes come from;
 - the package's source up to the training floor (sim, data, models, objectives, training: every .py
   file there), so that a code change there never reuses a warm-up made by older code; the floors
@@ -62,6 +63,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
+
+from anchoralign.data.collect import SUMMARY_FILE as COLLECT_SUMMARY_FILE
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +153,9 @@ def data_digest(datamodule) -> str:
     root = Path(source.source_path)
     if root.is_dir():
         for p in sorted(root.rglob("*")):
-            if p.is_file():
+            # the collection's summary says how the collection ran (its output path, wall time, speed), not what
+            # it wrote: hashed, the same demos collected in another clone or on a busier machine missed the store
+            if p.is_file() and p.relative_to(root).as_posix() != COLLECT_SUMMARY_FILE:
                 h.update(f"{p.relative_to(root).as_posix()}|{p.stat().st_size}\n".encode())
     return h.hexdigest()
 
