@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= osmesa
 export PYOPENGL_PLATFORM ?= osmesa
 
-.PHONY: system venv train test test-unit test-slow test-slurm check-install collect clean
+.PHONY: system venv train paper test test-unit test-slow test-slurm check-install collect clean
 
 # OSMesa renders MuJoCo offscreen on a CPU; ffmpeg is not needed (PyAV ships its codecs).
 system:
@@ -30,6 +30,24 @@ train: venv
 
 collect: venv
 	$(PY) collect.py
+
+# The paper grid on this machine, then its report (docs/paper_grid.md). COPIES copies of the sweep share
+# its jobs: each skips a job another copy runs, and one collects the demos and computes the shared head
+# warm-up while the others wait for them (anchoralign/holds.py). The first copy prints to the terminal, the
+# others to outputs/paper/GRID.copyN.log. Run it again to finish what is missing.
+COPIES ?= 2
+GRID ?= grid
+paper: venv
+	@mkdir -p outputs/paper; pids=""; \
+	for i in $$(seq 2 $(COPIES)); do \
+	  $(PY) train.py -m +sweep=paper grid_name=$(GRID) after_train.paper.workers=1 > outputs/paper/$(GRID).copy$$i.log 2>&1 & \
+	  pids="$$pids $$!"; \
+	done; \
+	trap 'kill $$pids 2>/dev/null; exit 130' INT TERM; \
+	rc=0; $(PY) train.py -m +sweep=paper grid_name=$(GRID) after_train.paper.workers=1 || rc=1; \
+	for p in $$pids; do wait $$p || rc=1; done; \
+	if [ $$rc != 0 ]; then echo "make paper: a copy of the grid failed (its output or outputs/paper/$(GRID).copy*.log say why); make paper again finishes what is missing" >&2; exit 1; fi
+	$(PY) analyze.py analysis=report dir=outputs/paper/$(GRID)
 
 # Every run prints its 15 slowest tests (--durations in pyproject.toml) and fails a test that hangs
 # past 600 s (pytest-timeout; slow/slurm tests get an hour, tests/conftest.py).

@@ -3,7 +3,7 @@
 Floors, lowest first (docs/design.md, "Floors"): sim -> data -> models -> objectives -> training
 -> serving -> evaluation -> analysis, then the leaves benchmarks and testing, which no floor
 imports. A module may import its own floor and any floor below it; the top-level
-modules (`anchoralign/__init__.py`, `anchoralign/paths.py`) sit under every floor and import no
+modules (`anchoralign/__init__.py`, `anchoralign/paths.py`, `anchoralign/holds.py`) sit under every floor and import no
 floor at all. Serving sits under evaluation because `eval.py policy=ws://...` evaluates through
 its client. Imports inside functions count: a lazy import is still a dependency.
 
@@ -20,7 +20,7 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "src" / "anchoralign"
 FLOORS = ("sim", "data", "models", "objectives", "training", "serving", "evaluation", "analysis")
 LEAVES = ("benchmarks", "testing")
-BASE = -1  # anchoralign/__init__.py, anchoralign/paths.py
+BASE = -1  # anchoralign/__init__.py, anchoralign/paths.py, anchoralign/holds.py
 
 # Known debt (issue 21), each entry "importer module -> imported name" with its reason; the comment
 # above each group names the fix. An entry that no longer matches fails the test, so the list only

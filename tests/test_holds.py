@@ -8,7 +8,7 @@ import sys
 import pytest
 from test_train import composed, dataset, small  # noqa: F401  (dataset: the synthetic LeRobot fixture)
 
-from anchoralign.training import holds
+from anchoralign import holds
 
 
 @pytest.fixture
@@ -66,3 +66,47 @@ def test_a_grid_job_held_by_another_process_is_skipped_before_any_compute(datase
     other_process.wait()
     m = run_main(composed(small(dataset, out, ["+skip_if_done=true"])))  # the holder died: this process runs it
     assert m["global_step"] == 3 and not (out / HOLD_FILE).exists()
+
+
+def test_demos_another_process_is_collecting_are_waited_for_not_collected_twice(dataset, tmp_path, other_process,
+                                                                               monkeypatch):
+    """Two copies of a grid command started together on a fresh clone: one collects the demos, the other waits
+    for them; a dead collector's hold is taken over and the demos collected once."""
+    import shutil
+    import threading
+
+    from hydra.utils import instantiate
+
+    import anchoralign.data.collect as collect
+    from anchoralign.data import datamodule
+
+    calls = []
+
+    def fake_collect(out, **kwargs):
+        calls.append(out)
+        shutil.copytree(dataset, out)
+
+    monkeypatch.setattr(collect, "collect_demos", fake_collect)
+    monkeypatch.setattr(datamodule, "COLLECT_POLL_S", 0.05)
+
+    def module(root):
+        dm = instantiate(composed(small(root, tmp_path)).data)
+        dm.collect_kwargs = {"n_episodes": 3}  # as data.collect gives it: collect when the folder is empty
+        return dm
+
+    root = tmp_path / "data" / "tabletop"
+    lock = root.parent / f".{root.name}.collecting"
+    lock.parent.mkdir(parents=True)
+    lock.write_text(json.dumps(_hold_of(other_process)))
+    threading.Timer(0.3, lambda: shutil.copytree(dataset, root)).start()  # the other copy finishes
+    module(root).prepare_data()
+    assert calls == [] and (root / "meta" / "info.json").is_file() and lock.exists()  # its hold, left alone
+    other_process.kill()
+    other_process.wait()
+    fresh = tmp_path / "data" / "other"
+    stale = fresh.parent / f".{fresh.name}.collecting"
+    stale.write_text(lock.read_text())  # a hold of the dead process
+    module(fresh).prepare_data()
+    assert calls == [fresh] and (fresh / "meta" / "info.json").is_file() and not stale.exists()
+    module(fresh).prepare_data()  # collected: nothing to do
+    assert calls == [fresh]

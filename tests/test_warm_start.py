@@ -183,7 +183,7 @@ def test_a_warmup_another_process_is_computing_is_waited_for_not_recomputed(data
     import sys
     import threading
 
-    from anchoralign.training import holds
+    from anchoralign import holds
 
     cfg = composed(small(dataset, tmp_path))
     a, dm = built(cfg)

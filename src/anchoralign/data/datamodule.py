@@ -36,6 +36,7 @@ from anchoralign.data.transforms import ImageAugment
 from anchoralign.paths import default_data_dir
 
 log = logging.getLogger(__name__)
+COLLECT_POLL_S = 10.0  # how often a process waiting for another's demo collection looks for them (s)
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -156,13 +157,25 @@ class AnchorAlignDataModule(pl.LightningDataModule):
     def prepare_data(self) -> None:
         if self.collect_kwargs is None:
             return
-        if (self.root / "meta" / "info.json").is_file():
+        from anchoralign import holds
+
+        def collected() -> bool:
+            return (self.root / "meta" / "info.json").is_file()
+
+        # Two copies of a grid command started together on a fresh clone would otherwise both collect into
+        # this folder (~10 min each, and the second rename fails): one collects, the other waits for it.
+        lock = self.root.parent / f".{self.root.name}.collecting"
+        if collected() or not holds.hold_unless(lock, collected, f"collecting the demos into {self.root}",
+                                                      poll_s=COLLECT_POLL_S):
             self._check_collected_recipe()
             return
-        from anchoralign.data.collect import collect_demos
+        try:
+            from anchoralign.data.collect import collect_demos
 
-        log.info("no dataset at %s: collecting the embedded tabletop demos there", self.root)
-        collect_demos(out=self.root, **self.collect_kwargs)
+            log.info("no dataset at %s: collecting the embedded tabletop demos there", self.root)
+            collect_demos(out=self.root, **self.collect_kwargs)
+        finally:
+            holds.release(lock)
 
     def _check_collected_recipe(self) -> None:
         """The dataset at root was collected by `collect_demos` (its summary says so): with the options

@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from anchoralign.data.normalize import NormStats
 from anchoralign.models.policy import VLAPolicy, build_policy
 from anchoralign.paths import run_dir
-from anchoralign.training import holds
+from anchoralign import holds
 from anchoralign.training.export import export_policy
 from anchoralign.training.head_warmup import warmup_seconds, warmup_stage_seconds
 from anchoralign.training.module import AnchorAlignModule, ObjectiveConfig, OptimConfig
@@ -47,7 +47,7 @@ class TrainedRun:
     global_step: int
 
 
-HOLD_FILE = ".running"  # in a grid job's directory while a process runs it (training/holds.py)
+HOLD_FILE = ".running"  # in a grid job's directory while a process runs it (anchoralign/holds.py)
 
 
 def build_evaluator(cfg: DictConfig) -> Any | None:

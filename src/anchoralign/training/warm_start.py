@@ -227,29 +227,23 @@ class WarmStartStore:
     def hold_or_wait(self, key: str, policy, poll_s: float = 15.0) -> WarmStart | None:
         """After a miss: take the hold on computing `key` and return None (compute it now, then `release`),
         or, while a live process on this machine holds it (another copy of a grid command), wait for its
-        entry and return that (training/holds.py)."""
-        from anchoralign.training import holds
+        entry and return that (anchoralign/holds.py)."""
+        from anchoralign import holds
 
-        lock, told = self.root / f".{key}.computing", False
-        while True:
-            holder = holds.acquire(lock)
-            if holder is None:
-                hit = self.load(key, policy)  # made between this process's miss and its hold
-                if hit is not None:
-                    holds.release(lock)
-                return hit
-            if not told:
-                log.info("warm-start store: %s is computing entry %s; waiting for it (checked every %.0f s)",
-                         holds.describe(holder), key, poll_s)
-                told = True
-            time.sleep(poll_s)
+        hit: WarmStart | None = None
+
+        def made() -> bool:
+            nonlocal hit
             hit = self.load(key, policy)
-            if hit is not None:
-                return hit
+            return hit is not None
+
+        if holds.hold_unless(self.root / f".{key}.computing", made, f"computing warm-start entry {key}", poll_s):
+            return None
+        return hit
 
     def release(self, key: str) -> None:
         """Drop this process's hold on computing `key` (hold_or_wait)."""
-        from anchoralign.training import holds
+        from anchoralign import holds
 
         holds.release(self.root / f".{key}.computing")
 

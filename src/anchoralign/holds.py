@@ -1,10 +1,14 @@
-"""Hold files: which live process on this machine is running a grid job or computing a head warm-up.
+"""Hold files: which live process on this machine is running a grid job, collecting the demos or computing a
+head warm-up.
 
 Why: a grid (`train.py -m +sweep=paper`) on a machine with cores to spare runs faster as two (or more)
 copies of the same command. Each copy skips the jobs another copy holds (`skip_if_done` runs only,
-training/train_policy.py), and a copy whose warm-up another copy is computing waits for that
-warm-up's store entry instead of computing it again (training/head_warmup.py). Without holds both
-copies would train the same job into the same directory, and both would pay for the shared warm-up.
+training/train_policy.py); a copy whose demos another copy is collecting waits for them
+(data/datamodule.py), and one whose warm-up another copy is computing waits for that warm-up's store
+entry (training/warm_start.py), instead of doing either again (`hold_unless`). Without holds both copies
+would train the same job into the same directory, both would collect the demos into one folder, and both
+would pay for the shared warm-up. It sits below every floor (like paths.py) because the data floor and
+the training floor both take holds.
 
 A hold is a small JSON file (host, pid, the process's start time) created with O_EXCL. It counts only
 while its process lives on this host: a hold left by a killed process, by a reused pid (the start
@@ -16,11 +20,14 @@ able to take its own directory back.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
+
+log = logging.getLogger(__name__)
 
 
 def _start_ticks(pid: int) -> str | None:
@@ -99,3 +106,26 @@ def release(path: str | Path) -> None:
 
 def describe(rec: dict[str, Any]) -> str:
     return f"pid {rec.get('pid')} on {rec.get('host')} (since {rec.get('since')})"
+
+
+def hold_unless(path: str | Path, ready: Callable[[], bool], what: str, poll_s: float = 15.0) -> bool:
+    """Take the hold at `path` to do a piece of work once on this machine, unless it is done.
+
+    True: this process holds it and does the work now (then `release(path)`). False: `ready()` is true,
+    because the work was finished before this process took the hold, or by the live process that held it,
+    which is waited for (`ready()` checked every `poll_s` s). A holder that dies leaves a stale hold, and the
+    next check takes it over."""
+    told = False
+    while True:
+        holder = acquire(path)
+        if holder is None:
+            if ready():  # finished between the caller's look and this hold
+                release(path)
+                return False
+            return True
+        if not told:
+            log.info("%s is %s; waiting for it (checked every %.0f s)", describe(holder), what, poll_s)
+            told = True
+        time.sleep(poll_s)
+        if ready():
+            return False
