@@ -37,14 +37,16 @@ collect: venv
 # others to outputs/paper/GRID.copyN.log. Run it again to finish what is missing.
 COPIES ?= 2
 GRID ?= grid
+# one copy of the grid, rolling out on 1 worker
+PAPER_COPY = $(PY) train.py -m +sweep=paper grid_name=$(GRID) after_train.paper.workers=1
 paper: venv
 	@mkdir -p outputs/paper; pids=""; \
 	for i in $$(seq 2 $(COPIES)); do \
-	  $(PY) train.py -m +sweep=paper grid_name=$(GRID) after_train.paper.workers=1 > outputs/paper/$(GRID).copy$$i.log 2>&1 & \
+	  $(PAPER_COPY) > outputs/paper/$(GRID).copy$$i.log 2>&1 & \
 	  pids="$$pids $$!"; \
 	done; \
 	trap 'kill $$pids 2>/dev/null; exit 130' INT TERM; \
-	rc=0; $(PY) train.py -m +sweep=paper grid_name=$(GRID) after_train.paper.workers=1 || rc=1; \
+	rc=0; $(PAPER_COPY) || rc=1; \
 	for p in $$pids; do wait $$p || rc=1; done; \
 	if [ $$rc != 0 ]; then echo "make paper: a copy of the grid failed (its output or outputs/paper/$(GRID).copy*.log say why); make paper again finishes what is missing" >&2; exit 1; fi
 	$(PY) analyze.py analysis=report dir=outputs/paper/$(GRID)
