@@ -1,6 +1,8 @@
 """The warm-start store: a finished warm-up is reused exactly when the warm-up would read the same things."""
 
 import json
+import tempfile
+from pathlib import Path
 
 import pytest
 import torch
@@ -166,6 +168,51 @@ def test_train_py_reuses_a_warmup_and_finetunes_to_the_same_weights(dataset, tmp
         m4["head_warmup"]["store_load_s"]
 
 
+def test_the_demo_frame_cache_made_in_a_second_process_gives_the_same_run(dataset, tmp_path, monkeypatch):
+    """head_warmup.parallel_cache: the demo frames are cached in a forked process (with its own loader worker)
+    while the locator's scenes are rendered and fitted here. It changes when the cache is made, not what:
+    the same store key, warm-up figures, per-frame answers and finetuned weights, to the bit."""
+    from anchoralign.training.run import main as run_main
+
+    handover = tmp_path / "tmp"
+    handover.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(handover))  # where ForkedDemoCache hands the cache over
+    runs = {}
+    for parallel in (False, True):
+        out = tmp_path / f"parallel_{parallel}"
+        runs[parallel] = run_main(composed(small(dataset, out, [*WARMUP, "data.num_workers=1",
+                                                                 f"callbacks.head_warmup.parallel_cache={parallel}"])))
+    seq, par = runs[False]["head_warmup"], runs[True]["head_warmup"]
+    assert par.get("cache_beside_locator") is True and "cache_beside_locator" not in seq
+    assert Path(par["store_entry"]).name == Path(seq["store_entry"]).name  # how it ran is not part of the key
+    for k in ("frames", "val_loss_action_before", "val_loss_action_after", "loss_action_final",
+              "locator_heldout_target_xy_cm", "offset_locator_heldout_offset_xy_cm"):
+        assert par[k] == seq[k], k
+    w = {p: load_file(str(tmp_path / f"parallel_{p}" / "export" / "model.safetensors")) for p in runs}
+    assert w[True].keys() == w[False].keys()
+    assert all(torch.equal(w[True][k], w[False][k]) for k in w[False]), [k for k in w[False] if not torch.equal(w[True][k], w[False][k])]
+    g = {p: torch.load(tmp_path / f"parallel_{p}" / "checkpoints" / "last.ckpt", map_location="cpu",
+                       weights_only=True)["anchoralign"]["episode_grounding"] for p in runs}
+    torch.testing.assert_close(g[True], g[False], atol=0, rtol=0, equal_nan=True)
+    assert not list(handover.glob("anchoralign-demo-cache-*"))  # the hand-over folder is gone
+
+
+def test_a_failing_second_process_says_what_to_do(dataset, tmp_path, monkeypatch):
+    from anchoralign.training import head_warmup
+
+    def broken(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(head_warmup, "cache_datamodule", broken)
+    cfg = composed(small(dataset, tmp_path, WARMUP))
+    policy, dm = built(cfg)
+    with head_warmup.ForkedDemoCache(policy, dm, head_warmup.HeadWarmupConfig(steps=1)) as job:
+        with pytest.raises(RuntimeError, match=r"(?s)OSError: disk full.*parallel_cache=false"):
+            job.result()
+        folder = job.dir
+    assert not folder.exists()
+
+
 def test_the_time_line_splits_the_train_stage():
     from anchoralign.training.train_policy import warmup_time_line
 
@@ -174,6 +221,11 @@ def test_the_time_line_splits_the_train_stage():
                     "finetuning and the rest 50 s")
     assert warmup_time_line({"store_load_s": 2.0, "cache_s": 20}, 30) == "warm-up loaded from the store in 2 s, finetuning 28 s"
     assert warmup_time_line({}, 5) == ""
+    # the demo-frame cache made beside the locator stages: its seconds overlapped theirs, the wall time is the warm-up's
+    beside = {"locator_cache_s": 10, "locator_train_s": 25, "cache_s": 30, "train_s": 15, "wall_s": 52, "cache_beside_locator": True}
+    assert warmup_time_line(beside, 100) == ("warm-up 52 s (locator scenes 10 s, locator fit 25 s, demo-frame cache "
+                                             "(second process, beside the locator stages) 30 s, head steps 15 s), "
+                                             "finetuning and the rest 48 s")
 
 
 def test_a_warmup_another_process_is_computing_is_waited_for_not_recomputed(dataset, tmp_path):

@@ -63,5 +63,8 @@ head_warmup:                    # LP-FT: the new action head first trains on cac
   hover_steps: 6000
   hover_radius: 0.06
   hover_yaw_range: 1.0
+  # cache the demo frames in a second (forked) process while this one renders and fits the locator's scenes:
+  # the same warm-up, the second core no longer idle (training/head_warmup.py, ForkedDemoCache)
+  parallel_cache: true
   store: ${oc.select:paths.data_dir,data}/warm_starts  # finished warm-ups by what they read (training/warm_start.py):
                                 # a grid seed's arms and re-runs load one instead of recomputing it; null: off

@@ -37,9 +37,13 @@ share one warm-up.
 from __future__ import annotations
 
 import logging
+import multiprocessing as mp
 import random
+import shutil
+import tempfile
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
@@ -86,6 +90,10 @@ class HeadWarmupConfig:
     hover_steps: int = 6000
     hover_radius: float = 0.06
     hover_yaw_range: float = 1.0
+    # cache the demo frames in a second (forked) process while this one renders and fits the locator's scenes
+    # (policies with a locator, single-process training, platforms with fork): the two stages read nothing of
+    # each other's, so the result is the same either way (ForkedDemoCache)
+    parallel_cache: bool = True
     # a folder of finished warm-ups (training/warm_start.py): a run whose warm-up inputs match an entry
     # loads it instead of recomputing it; null: always compute, keep nothing
     store: str | None = None
@@ -120,6 +128,20 @@ class CachedContexts:
 
     def __len__(self) -> int:
         return int(self.raw.shape[0])
+
+    def save(self, path) -> None:
+        """Write the cache's tensors as safetensors (reading them back runs no code)."""
+        from safetensors.torch import save_file
+
+        save_file({f.name: getattr(self, f.name).contiguous() for f in fields(self) if getattr(self, f.name) is not None},
+                  str(path))
+
+    @classmethod
+    def load(cls, path) -> "CachedContexts":
+        from safetensors.torch import load_file
+
+        tensors = load_file(str(path))
+        return cls(**{f.name: tensors.get(f.name) for f in fields(cls)})
 
     def locator_inputs(self, idx, layers: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(vision states of decoder `layers`, concatenated per token, as float; instruction codes; mask) of
@@ -444,6 +466,77 @@ def cache_datamodule(policy, datamodule, cfg: HeadWarmupConfig, progress: bool =
     return concat(parts), val
 
 
+class ForkedDemoCache:
+    """`cache_datamodule` in a second process while this one goes on with the locator's scenes and fits.
+
+    Why: the demo-frame cache (~10 min for 300 demos here) and the locator's stages (~12 min) read nothing
+    of each other's (the cache runs the backbone, the locator stages render scenes and fit the locator,
+    which `policy.encode` does not read), and a warm-up in one process leaves the second core idle. Why a
+    fork: the child starts from this process's memory as it is (the policy, the DataModule and its open
+    dataset), so nothing is pickled or rebuilt, and it draws from the same random state the cache would have
+    started from here (`HeadWarmup._warm_up` gives each stage its own copy of the generators, so their order
+    does not matter). The child only encodes; it never renders (a forked OSMesa context is not safe). It
+    hands the cache back as safetensors files in a temporary folder (TMPDIR), removed on `close`.
+    """
+
+    def __init__(self, policy, datamodule, cfg: HeadWarmupConfig):
+        self.dir = Path(tempfile.mkdtemp(prefix="anchoralign-demo-cache-"))
+        self.proc = mp.get_context("fork").Process(target=_cache_in_child, args=(policy, datamodule, cfg, self.dir),
+                                                   name="anchoralign demo-frame cache")
+        self.proc.start()
+        log.info("head warm-up: caching the demo frames in a second process (pid %d) while the locator's scenes "
+                 "are rendered and fitted here", self.proc.pid)
+
+    @staticmethod
+    def available(trainer) -> bool:
+        """Whether a fork can cache beside this process: one process trains, and the platform forks."""
+        return int(getattr(trainer, "world_size", 1) or 1) == 1 and "fork" in mp.get_all_start_methods()
+
+    def result(self) -> tuple[CachedContexts, CachedContexts | None, float]:
+        """Wait for the child: (train cache, val cache or None, the child's seconds)."""
+        t0 = time.perf_counter()
+        self.proc.join()
+        if self.proc.exitcode != 0:
+            err = self.dir / "error.txt"
+            why = err.read_text() if err.exists() else f"it exited with code {self.proc.exitcode}"
+            raise RuntimeError(f"head_warmup: the second process caching the demo frames failed:\n{why}\n"
+                               f"callbacks.head_warmup.parallel_cache=false caches them in this process instead")
+        val = self.dir / "val.safetensors"
+        out = (CachedContexts.load(self.dir / "train.safetensors"), CachedContexts.load(val) if val.exists() else None,
+               float((self.dir / "seconds").read_text()))
+        log.info("head warm-up: the demo-frame cache (%d frames, %.0f s in the second process) was waited for %.0f s",
+                 len(out[0]), out[2], time.perf_counter() - t0)
+        return out
+
+    def close(self) -> None:
+        if self.proc.is_alive():  # this process failed or was interrupted first
+            self.proc.terminate()
+            self.proc.join(30)
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def __enter__(self) -> "ForkedDemoCache":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _cache_in_child(policy, datamodule, cfg: HeadWarmupConfig, out: Path) -> None:
+    """ForkedDemoCache's child: cache, write, and say how long it took (or what went wrong)."""
+    import traceback
+
+    t0 = time.perf_counter()
+    try:
+        train, val = cache_datamodule(policy, datamodule, cfg, progress=False)
+        train.save(out / "train.safetensors")
+        if val is not None:
+            val.save(out / "val.safetensors")
+        (out / "seconds").write_text(f"{time.perf_counter() - t0:.1f}")
+    except BaseException:
+        (out / "error.txt").write_text(traceback.format_exc())
+        raise
+
+
 def cache_scenes(policy, datamodule, cfg: HeadWarmupConfig, progress: bool = True,
                  hover: bool = False) -> tuple[CachedContexts, torch.Tensor, torch.Tensor]:
     """Render `locator_scenes` tabletop scenes (`hover`: `hover_scenes` with the gripper above the target,
@@ -466,6 +559,9 @@ def cache_scenes(policy, datamodule, cfg: HeadWarmupConfig, progress: bool = Tru
             torch.from_numpy(scenes.grounding), torch.from_numpy(scenes.proprio))
 
 
+# HeadWarmupConfig fields that say how the warm-up runs, not what it computes: not part of its store key
+HOW_NOT_WHAT = ("store", "parallel_cache")
+
 # The stages a computed warm-up records (HeadWarmup.result), in the order they run, with their names.
 WARMUP_STAGES = (("locator scenes", "locator_cache_s"), ("locator fit", "locator_train_s"),
                  ("hover scenes", "hover_cache_s"), ("hover fit", "hover_train_s"),
@@ -473,18 +569,25 @@ WARMUP_STAGES = (("locator scenes", "locator_cache_s"), ("locator fit", "locator
 
 
 def warmup_stage_seconds(record: dict[str, Any]) -> list[tuple[str, float]]:
-    """(stage, seconds) of a warm-up this run computed; [] for one it loaded (its stage times are the maker's)."""
+    """(stage, seconds) of a warm-up this run computed; [] for one it loaded (its stage times are the maker's).
+    A demo-frame cache made in a second process (ForkedDemoCache) is named so: its seconds overlapped the
+    locator stages', and the warm-up's wall time is `wall_s`, not the sum."""
     if "store_load_s" in record:
         return []
-    return [(name, float(record[k])) for name, k in WARMUP_STAGES if k in record]
+    beside = bool(record.get("cache_beside_locator"))
+    return [(f"{name} (second process, beside the locator stages)" if beside and k == "cache_s" else name, float(record[k]))
+            for name, k in WARMUP_STAGES if k in record]
 
 
 def warmup_seconds(record: dict[str, Any]) -> float:
     """Seconds this run's train stage spent on its head warm-up (a metrics.json `head_warmup` record): the
-    store's key, load and any wait for another copy's entry when it was loaded, the stages' sum when computed.
-    A loaded record still carries its maker's stage times, which are not this run's."""
+    store's key, load and any wait for another copy's entry when it was loaded, its wall time when computed
+    (the stages' sum for records written before the wall time was). A loaded record still carries its maker's
+    stage times, which are not this run's."""
     if "store_load_s" in record:
         return float(record["store_load_s"])
+    if "wall_s" in record:
+        return float(record["wall_s"])
     return sum(v for _, v in warmup_stage_seconds(record))
 
 
@@ -517,7 +620,8 @@ class HeadWarmup(pl.Callback):
 
             store = WarmStartStore(self.cfg.store)
             t0 = time.perf_counter()
-            key = warm_start_key(policy, dm, {k: v for k, v in asdict(self.cfg).items() if k != "store"},
+            # where the warm-up is kept and whether its cache ran in a second process change nothing it computes
+            key = warm_start_key(policy, dm, {k: v for k, v in asdict(self.cfg).items() if k not in HOW_NOT_WHAT},
                                  getattr(pl_module, "run_config", None))
             hit = store.load(key["key"], policy)
             if hit is None and trainer.is_global_zero:  # another process may be computing this very warm-up
@@ -552,17 +656,34 @@ class HeadWarmup(pl.Callback):
         pl_module.train()
 
     def _warm_up(self, trainer, pl_module, dm, policy, log_fn) -> None:
-        t0 = time.perf_counter()
-        train, val = cache_datamodule(policy, dm, self.cfg, progress=trainer.is_global_zero)
-        t_cache = time.perf_counter() - t0
-        if getattr(policy, "locator", None) is not None:
-            self.result.update(self._warm_locator(policy, dm, log_fn, trainer.is_global_zero))
+        # The demo-frame cache and the locator's stages each draw from their own copy of the random
+        # generators (fork_rng), so the head's steps start from the same state whether the two ran one
+        # after the other or side by side (ForkedDemoCache), and in either order.
+        t_start = time.perf_counter()
+        has_locator = getattr(policy, "locator", None) is not None
+        progress = trainer.is_global_zero
+        if has_locator and self.cfg.parallel_cache and self.cfg.locator_scenes and ForkedDemoCache.available(trainer):
+            with ForkedDemoCache(policy, dm, self.cfg) as job:
+                with torch.random.fork_rng():
+                    self.result.update(self._warm_locator(policy, dm, log_fn, progress))
+                train, val, t_cache = job.result()
+            self.result["cache_beside_locator"] = True
+        else:
+            t0 = time.perf_counter()
+            with torch.random.fork_rng():
+                train, val = cache_datamodule(policy, dm, self.cfg, progress=progress)
+            t_cache = time.perf_counter() - t0
+            if has_locator:
+                with torch.random.fork_rng():
+                    self.result.update(self._warm_locator(policy, dm, log_fn, progress))
+        if has_locator:
             answer_frames(policy, pl_module, train, val, dm.source, hold=int(self.cfg.frame_stride) - 1)
         t1 = time.perf_counter()
         before_val = head_l1(policy, val) if val is not None else float("nan")
         curve = fit_head(policy, train, self.cfg, log_fn, progress=trainer.is_global_zero)
         self.result.update({"frames": len(train), "cache_s": round(t_cache, 1),
                             "train_s": round(time.perf_counter() - t1, 1),
+                            "wall_s": round(time.perf_counter() - t_start, 1),
                             "loss_action_final": curve[-1] if curve else float("nan"),
                             "val_loss_action_before": before_val,
                             "val_loss_action_after": head_l1(policy, val) if val is not None else float("nan")})
