@@ -170,6 +170,22 @@ def grid(tmp_path: Path) -> Path:
     return tmp_path
 
 
+def test_the_cost_per_step_counts_the_steps_the_timed_process_trained(tmp_path: Path) -> None:
+    """A resumed run's train seconds are its last process's: divided by the steps that process trained, and a
+    run that resumed at its last step (it trained none) gives no figure, not ~0 s a step."""
+    from anchoralign.analysis.paper_report import COST, add_cost
+
+    for s, (train_s, trained) in enumerate([(100.0, None), (30.0, 10), (0.3, 0)]):  # 50 steps in all, each
+        _job(tmp_path, "bc_baseline", s, 0.5, 0.5, (0.5, 0.5), [0.9], align=None, train_s=train_s)
+        if trained is not None:
+            f = tmp_path / "bc_baseline" / f"seed{s}" / "metrics.json"
+            f.write_text(json.dumps({**json.loads(f.read_text()), "steps_trained": trained}))
+    agg = aggregate(tmp_path, finished_only=True)
+    add_cost(agg)
+    cost = agg.arms[0].metrics[COST]
+    assert cost.n == 2 and sorted(cost.values) == pytest.approx([2.0, 3.0])  # 100 s / 50 steps, 30 s / 10
+
+
 def _verdicts(data: dict) -> dict[str, str]:
     return {c["claim"]: c["verdict"] for c in data["claims"]}
 

@@ -87,13 +87,13 @@ def test_every_experiment_runs_3_steps(exp, dataset, tmp_path):
 
 
 def test_resume_and_eval_at_end(dataset, tmp_path):
-    run_main(composed(small(dataset, tmp_path)))
+    assert run_main(composed(small(dataset, tmp_path)))["steps_trained"] == 3
     assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 3  # the final state
     cfg = composed(small(dataset, tmp_path, ["trainer.max_steps=5", "eval_at_end=true", "eval.episodes=1",
                                               "eval.workers=1", "eval.max_steps=8", "eval.videos_per_cell=0",
                                               "eval.progress=false"]))
     m = run_main(cfg)
-    assert m["global_step"] == 5  # resumed from last.ckpt at step 3
+    assert m["global_step"] == 5 and m["steps_trained"] == 2  # resumed from last.ckpt at step 3
     ev = m["eval"]
     assert ev["episodes"] == 1 and 0.0 <= ev["success_rate"] <= 1.0
     assert (tmp_path / "eval" / "tabletop" / "results.json").is_file()

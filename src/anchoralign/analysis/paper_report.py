@@ -70,12 +70,14 @@ def add_cost(agg: Aggregate) -> None:
     """``cost/s_per_step`` per arm: each run's finetuning wall time / its steps ((time_s.train - its head
     warm-up's seconds) / global_step). The warm-up is left out because one run of a grid computes it and the
     others load it (cotrain_ki's first seed would otherwise count ~2,000 s of warm-up as ~7 s a step).
-    A run resumed from a checkpoint counts only its last process's time, so its figure is low."""
+    A run resumed from a checkpoint counts its last process's seconds over the steps that process trained
+    (`steps_trained`); one that resumed at its final step trained none and gives no figure. A record written
+    before `steps_trained` was (2026-12-22) counts `global_step`, so a resumed one of those reads low."""
     root = Path(agg.dir)
     for arm in agg.arms:
         vals = []
         for _, m in _job_metrics(root, arm):
-            t, n = (m.get("time_s") or {}).get("train"), m.get("global_step")
+            t, n = (m.get("time_s") or {}).get("train"), m.get("steps_trained", m.get("global_step"))
             if t is not None and n:
                 vals.append((float(t) - warmup_seconds(m.get("head_warmup") or {})) / float(n))
         s = _stat(vals)

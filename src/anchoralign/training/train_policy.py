@@ -170,7 +170,11 @@ def _train_and_evaluate(cfg: DictConfig, out_dir: Path, t_start: float) -> dict[
     # --- fit ------------------------------------------------------------------------------
     callbacks = instantiate_named(cfg.get("callbacks"))
     loggers = instantiate_named(cfg.get("logger"))
-    trainer: pl.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    # the step this process starts training from (a resumed run: its checkpoint's), so that metrics.json can say
+    # how many steps the train stage's seconds bought (the report's cost per step)
+    first_step: list[int] = []
+    at_start = pl.pytorch.callbacks.LambdaCallback(on_train_start=lambda tr, _: first_step.append(int(tr.global_step)))
+    trainer: pl.Trainer = instantiate(cfg.trainer, callbacks=[*callbacks, at_start], logger=loggers or False)
     from anchoralign.training.resume import resolve_ckpt_path
 
     ckpt_path = resolve_ckpt_path(cfg)
@@ -194,6 +198,8 @@ def _train_and_evaluate(cfg: DictConfig, out_dir: Path, t_start: float) -> dict[
         "task": str(cfg.get("task", "policy")),
         "experiment": list(cfg.get("tags") or []),
         "global_step": int(trainer.global_step),
+        # steps this process trained: global_step less the resumed checkpoint's (0: it resumed at its last step)
+        "steps_trained": int(trainer.global_step) - (first_step[0] if first_step else int(trainer.global_step)),
         "final": losses,
         "params": {"total": n_total, "trainable": n_train},
         "time_s": {"collect": round(t_collect, 1), "data": round(t_data, 1), "train": round(t_train, 1)},
