@@ -1,0 +1,5 @@
+- +experiment=ablation_shuffle
+- seed=2
+- +sweep=paper
+- grid_name=grid300
+- after_train.paper.workers=1

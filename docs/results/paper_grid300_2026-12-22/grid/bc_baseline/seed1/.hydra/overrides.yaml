@@ -1,0 +1,5 @@
+- +experiment=bc_baseline
+- seed=1
+- +sweep=paper
+- grid_name=grid300
+- after_train.paper.workers=1

@@ -1,0 +1,5 @@
+- +experiment=cotrain_ki
+- seed=2
+- +sweep=paper
+- grid_name=grid300
+- after_train.paper.workers=1
