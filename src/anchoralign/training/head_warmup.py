@@ -36,6 +36,7 @@ share one warm-up.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import random
@@ -662,20 +663,19 @@ class HeadWarmup(pl.Callback):
         t_start = time.perf_counter()
         has_locator = getattr(policy, "locator", None) is not None
         progress = trainer.is_global_zero
-        if has_locator and self.cfg.parallel_cache and self.cfg.locator_scenes and ForkedDemoCache.available(trainer):
-            with ForkedDemoCache(policy, dm, self.cfg) as job:
+        beside = has_locator and self.cfg.parallel_cache and self.cfg.locator_scenes and ForkedDemoCache.available(trainer)
+        with ForkedDemoCache(policy, dm, self.cfg) if beside else contextlib.nullcontext() as job:
+            if job is None:  # the cache here, first
+                t0 = time.perf_counter()
                 with torch.random.fork_rng():
-                    self.result.update(self._warm_locator(policy, dm, log_fn, progress))
-                train, val, t_cache = job.result()
-            self.result["cache_beside_locator"] = True
-        else:
-            t0 = time.perf_counter()
-            with torch.random.fork_rng():
-                train, val = cache_datamodule(policy, dm, self.cfg, progress=progress)
-            t_cache = time.perf_counter() - t0
+                    train, val = cache_datamodule(policy, dm, self.cfg, progress=progress)
+                t_cache = time.perf_counter() - t0
             if has_locator:
                 with torch.random.fork_rng():
                     self.result.update(self._warm_locator(policy, dm, log_fn, progress))
+            if job is not None:
+                train, val, t_cache = job.result()
+                self.result["cache_beside_locator"] = True
         if has_locator:
             answer_frames(policy, pl_module, train, val, dm.source, hold=int(self.cfg.frame_stride) - 1)
         t1 = time.perf_counter()
