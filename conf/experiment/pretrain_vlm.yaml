@@ -7,13 +7,19 @@
 # kept (training/pretrain_vlm.py). It runs on the shared trainer / callbacks / logger groups: an
 # interrupted run resumes from <run>/checkpoints/last.ckpt when started again in the same run dir
 # (hydra.run.dir=<run>), the order of batches after the resume point excepted.
+# Two processes of one torch thread each (trainer=ddp_cpu; docs/design.md §6.1): each takes scenes_per_batch
+# scenes a step from its half of the corpus, so a step sees 16 scenes. trainer=default runs one process,
+# trainer=ddp the GPUs. Each process holds the corpus in memory (~8.7 GB for the 16,000 scenes).
+defaults:
+  - override /trainer: ddp_cpu
+
 task: pretrain_vlm
 seed: 0
 tags: [pretrain_vlm]
 eval_at_end: false
 
 trainer:
-  max_steps: 6300               # 3,000 tower steps (~14 min) + 3,300 VQA steps (~1.1 s each on one core)
+  max_steps: 6300               # 3,000 tower steps + 3,300 VQA steps (~1.1 s each, 16 scenes on two processes)
   val_check_interval: 500       # steps between validation passes (loss + greedy accuracy)
   limit_val_batches: 4
   gradient_clip_val: 1.0
@@ -41,7 +47,7 @@ pretrain:
   conv_stem: [16, 32, 64]       # conv stages before each tower (stride 8): the towers patchify a 16x16 map
   coord_channels: true          # x, y channels into the stem (the tokens carry where they are)
   projector_merge: 1            # k x k patch merger before the projector; patch 4 + merge 2 keeps 64 tokens/image
-  scenes_per_batch: 8          # a batch is 8 scenes x ~19 questions, packed one sequence per scene
+  scenes_per_batch: 8          # per process: 8 scenes x ~23 questions, packed one sequence per scene
   eval_batch_size: 128
   max_eval_questions: null
   lr: 1.0e-3                    # at 3e-3 the vision-needle probe stayed at chance (experiments/vision_needle.py)
@@ -58,7 +64,8 @@ pretrain:
   warmup_steps: 60
   max_time_min: 80              # safety cap on a shared CPU (the schedule assumes trainer.max_steps)
   val_generate_items: 256
-  num_threads: 1               # on a shared 2-core CPU one thread is ~10x faster than two (no barrier stalls)
+  num_threads: 1               # per process: on a shared 2-core CPU one thread is ~10x faster than two (no barrier
+                               # stalls); the second core runs the second DDP process
   progress: true
   install: false
   init_from: null                # a backbone folder to continue from (null = random init)

@@ -34,6 +34,7 @@ from typing import Any
 
 import lightning as L
 import numpy as np
+from lightning.pytorch.utilities import rank_zero_only
 import torch
 from hydra.utils import instantiate
 from torch import nn
@@ -195,6 +196,12 @@ class VLMPretrainModule(L.LightningModule):
         self.lr, self.weight_decay = lr, weight_decay
         self.warmup_steps, self.max_steps, self.min_lr_ratio = warmup_steps, max_steps, min_lr_ratio
         self.val_examples: list[VQAExample] = []
+        # one entry per validation pass (metrics.json "curve"; kept in checkpoints so a resumed run has all of it)
+        self.curve: list[dict[str, Any]] = []
+        self._val_dense: dict[str, list[float]] = {}
+        # this process's training steps per stage, validation passes excluded (metrics.json "train_step_s")
+        self.step_seconds: dict[str, list[float]] = {"towers": [], "vqa": []}
+        self._step_start: tuple[str, float] | None = None
 
     def in_tower_stage(self) -> bool:
         return self.global_step < self.tower_steps
@@ -251,30 +258,60 @@ class VLMPretrainModule(L.LightningModule):
         dense = sum((loss for name, (loss, _) in terms.items() if name != "referent"), zero)
         # the referent term carries its own weight (referent_loss_weight); the dense ones share patch_loss_weight
         total = self.patch_loss_weight * dense + terms.get("referent", (zero, None))[0] + (answer if answer is not None else 0.0)
-        self.log(f"{prefix}/loss", total, prog_bar=True, batch_size=n)
+        sync = prefix == "val"  # validation means over every rank's batches (no-op in one process)
+        self.log(f"{prefix}/loss", total, prog_bar=True, batch_size=n, sync_dist=sync)
         if answer is not None:
-            self.log(f"{prefix}/answer_loss", answer, batch_size=n)
+            self.log(f"{prefix}/answer_loss", answer, batch_size=n, sync_dist=sync)
         for name, (loss, acc) in terms.items():
-            self.log(f"{prefix}/referent_loss" if name == "referent" else f"{prefix}/patch_{name}_loss", loss, batch_size=n)
+            self.log(f"{prefix}/referent_loss" if name == "referent" else f"{prefix}/patch_{name}_loss", loss, batch_size=n,
+                     sync_dist=sync)
             if acc is not None:
-                self.log(f"{prefix}/patch_{name}_acc", acc, batch_size=n, prog_bar=prefix == "val")
+                self.log(f"{prefix}/patch_{name}_acc", acc, batch_size=n, prog_bar=prefix == "val", sync_dist=sync)
         if prefix == "train":
             self.log("train/stage", 1.0 if self.in_tower_stage() else 2.0, batch_size=n)
         return total
+
+    def on_train_batch_start(self, batch, batch_idx):
+        self._step_start = ("towers" if self.in_tower_stage() else "vqa", time.perf_counter())
+
+    def on_train_batch_end(self, outputs, batch, batch_idx):
+        if self._step_start is not None:  # forward, backward, the gradient all-reduce under DDP, the optimizer step
+            stage, t0 = self._step_start
+            self.step_seconds[stage].append(time.perf_counter() - t0)
 
     def training_step(self, batch, _idx):
         tower_stage = self.in_tower_stage()
         return self._log_step("train", batch, *self._losses(batch, self.loss_weighting, answer=not tower_stage))
 
     def validation_step(self, batch, _idx):
-        self._log_step("val", batch, *self._losses(batch, "token", answer=not self.in_tower_stage()))
+        answer, terms = self._losses(batch, "token", answer=not self.in_tower_stage())
+        for name, (_, acc) in terms.items():
+            if acc is not None:
+                self._val_dense.setdefault(name, []).append(float(acc))
+        self._log_step("val", batch, answer, terms)
 
     def on_validation_epoch_end(self):
-        if self.val_examples and not self.trainer.sanity_checking and not self.in_tower_stage():
+        dense, self._val_dense = self._val_dense, {}
+        if self.trainer.sanity_checking:
+            return
+        # lm_steps: the steps the LM has trained so far (0 through the tower stage)
+        point: dict[str, Any] = {"step": int(self.global_step), "lm_steps": max(0, int(self.global_step) - self.tower_steps),
+                                 # this rank's validation batches (under DDP each rank validates its own share)
+                                 "dense_accuracy": {k: float(np.mean(v)) for k, v in sorted(dense.items())}}
+        if self.val_examples and not self.in_tower_stage():
+            # every rank scores the same examples with the same weights, so the numbers agree across ranks
             s = score_examples(self.backbone, self.val_examples, split="val", progress=False)
-            self.log("val/accuracy", s.accuracy, prog_bar=True)
+            self.log("val/accuracy", s.accuracy, prog_bar=True, rank_zero_only=True)
             for t, (a, _) in s.per_type.items():
-                self.log(f"val/acc_{t}", a)
+                self.log(f"val/acc_{t}", a, rank_zero_only=True)
+            point.update(accuracy=s.accuracy, questions=s.n, per_type={t: a for t, (a, _) in s.per_type.items()})
+        self.curve.append(point)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["pretrain_curve"] = list(self.curve)
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.curve = list(checkpoint.get("pretrain_curve", []))
 
     def lr_factor(self, step: int, vision: bool) -> float:
         """Multiplier of `lr` at `step`. Vision side: warmup, full lr through the tower stage, then
@@ -308,6 +345,29 @@ class VLMPretrainModule(L.LightningModule):
                                                    "interval": "step"}}
 
 
+def _step_summary(seconds: dict[str, list[float]], skip: int = 5) -> dict[str, float | int | None]:
+    """Median seconds per training step of this process in each stage, the first `skip` of a stage left out
+    when it has more than twice as many (start-up), and how many steps were timed (a resumed run times only
+    the steps it trained): the figure `benchmarks.pretrain_speed` compares across process counts."""
+    out: dict[str, float | int | None] = {"steps_timed": sum(len(v) for v in seconds.values())}
+    for name, part in seconds.items():
+        part = part[skip:] if len(part) > 2 * skip else part
+        out[name] = float(np.median(part)) if part else None
+    return out
+
+
+def _world_size(trainer_cfg) -> int:
+    """Processes the trainer config asks for (devices x nodes; 1 for "auto" or a device list)."""
+    devices = trainer_cfg.get("devices", 1)
+    n = int(devices) if isinstance(devices, int) or (isinstance(devices, str) and devices.isdigit()) else 1
+    return max(1, n) * max(1, int(trainer_cfg.get("num_nodes", 1) or 1))
+
+
+@rank_zero_only
+def rank_zero_print(*args) -> None:
+    print(*args, flush=True)
+
+
 def ensure_corpus(pc) -> Path:
     """The corpus folder; generated with the world's `collect_vqa` when absent and `generate` is set."""
     path = resolve_path(pc.corpus_dir)
@@ -324,7 +384,7 @@ def ensure_corpus(pc) -> Path:
         raise FileNotFoundError(f"VQA corpus {path} not found; run `python collect.py kind=vqa out={path}`")
     from anchoralign.data.vqa import collect_vqa
 
-    print(f"[pretrain_vlm] generating the VQA corpus ({pc.n_scenes} scenes) into {path}")
+    rank_zero_print(f"[pretrain_vlm] generating the VQA corpus ({pc.n_scenes} scenes) into {path}")
     collect_vqa(n_scenes=int(pc.n_scenes), out=path, seed=int(pc.get("corpus_seed", 0)),
                 image_size=int(pc.get("image_size", 64)), heldout_fraction=float(pc.get("heldout_fraction", 0.1)),
                 overwrite=False)
@@ -365,8 +425,8 @@ def run_pretrain(cfg) -> dict:
     grid = math.isqrt(backbone.num_vision_tokens // backbone.num_cameras) if patch_w > 0 else None
     train = load_split(corpus, pc.train_split, pc.get("max_train_items"), grid)
     val = load_split(corpus, pc.eval_split, pc.get("max_eval_items"), grid)
-    print(f"[pretrain_vlm] corpus {corpus}: {train.num_questions} train questions ({len(train)} scenes), "
-          f"{val.num_questions} {pc.eval_split} questions ({len(val)} scenes)")
+    rank_zero_print(f"[pretrain_vlm] corpus {corpus}: {train.num_questions} train questions ({len(train)} scenes), "
+                    f"{val.num_questions} {pc.eval_split} questions ({len(val)} scenes)")
     max_steps = int(cfg.trainer.max_steps)
     module = VLMPretrainModule(backbone, lr=float(pc.lr), weight_decay=float(pc.weight_decay),
                                warmup_steps=int(pc.warmup_steps), max_steps=max_steps,
@@ -381,17 +441,23 @@ def run_pretrain(cfg) -> dict:
     train_dl = DataLoader(train, batch_size=int(pc.scenes_per_batch), shuffle=True, drop_last=True, generator=g,
                           collate_fn=train.collate, num_workers=0)
     val_dl = DataLoader(val, batch_size=int(pc.scenes_per_batch), shuffle=False, collate_fn=val.collate, num_workers=0)
-    # the shared trainer, callbacks and logger groups (conf/experiment/pretrain_vlm.yaml sets their sizes)
+    # the shared trainer, callbacks and logger groups (conf/experiment/pretrain_vlm.yaml sets their sizes).
+    # With trainer=ddp_cpu (or trainer=ddp on GPUs) each of the trainer's processes runs this function up to
+    # fit() and takes scenes_per_batch scenes a step from its share of the corpus (Lightning's distributed
+    # sampler): a step then sees world_size x scenes_per_batch scenes.
+    world = _world_size(cfg.trainer)
     callbacks = instantiate_named(cfg.get("callbacks"))
     loggers = instantiate_named(cfg.get("logger"))
     trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False,
-                                     val_check_interval=min(int(cfg.trainer.val_check_interval), len(train_dl)),
+                                     val_check_interval=min(int(cfg.trainer.val_check_interval), max(1, len(train_dl) // world)),
                                      max_time=timedelta(minutes=float(pc.max_time_min)) if pc.get("max_time_min") else None)
     trainer.fit(module, train_dl, val_dl, ckpt_path=resolve_ckpt_path(cfg, run))
     ckpt_cbs = [c for c in callbacks if isinstance(c, L.pytorch.callbacks.ModelCheckpoint) and c.dirpath]
-    if ckpt_cbs:  # the final state, whatever step the periodic saves stopped at
+    if ckpt_cbs:  # the final state, whatever step the periodic saves stopped at (every rank calls it; rank 0 writes)
         trainer.save_checkpoint(str(Path(ckpt_cbs[0].dirpath) / "last.ckpt"))
     train_s = time.perf_counter() - t0
+    if not trainer.is_global_zero:  # rank 0 exports, scores and installs; the others are done
+        return {"task": "pretrain_vlm", "global_rank": trainer.global_rank}
 
     backbone.eval()
     out_dir = run / "export" / "backbone"
@@ -408,7 +474,10 @@ def run_pretrain(cfg) -> dict:
                "accuracy_without_caption": score.accuracy_without("caption"),
                "train_questions": train.num_questions, "train_scenes": len(train), "steps": int(trainer.global_step),
                "tower_steps": module.tower_steps, "wall_time_s": time.perf_counter() - t0,
-               "train_time_s": train_s, "threads": torch.get_num_threads()}
+               "train_time_s": train_s, "threads": torch.get_num_threads(), "processes": trainer.world_size,
+               "batches_per_epoch": int(trainer.num_training_batches),  # per process: its share of the corpus
+               "train_step_s": _step_summary(module.step_seconds),
+               "scenes_per_step": int(pc.scenes_per_batch) * trainer.world_size, "curve": module.curve}
     (run / "metrics.json").write_text(json.dumps(metrics, indent=2))
     if pc.get("install", False):
         dest = tiny_vlm_asset_dir()
