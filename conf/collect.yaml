@@ -17,7 +17,7 @@ overwrite: false      # true replaces a non-empty out
 max_steps: 150        # episode step limit (demos)
 max_tries: null       # demos: attempts before giving up; null = 2 * n_episodes + 10
 heldout_fraction: 0.1 # vqa: share of scenes in the held-out split
-workers: 2            # demos: expert processes (the parent encodes and writes); same dataset for any count
+workers: 2            # demos: expert processes (the parent encodes and writes); vqa: rendering processes; same data for any count
 aim_noise: 0.0        # demos: the expert first hovers off the target by N(0, this) m per axis, then corrects
 dart_noise: 0.0       # demos: DART, the approach and descent executed with noise of this std (m per step), labels the expert's
 regrasp_fraction: 0.0 # demos: this share of episodes starts after a planned miss beside the target (the expert reopens, retries)

@@ -24,6 +24,11 @@ def test_every_arm_runs_and_reports(corpus, capsys):
     assert by["patch4_merge2"]["patches_per_image"] == by["patch4"]["patches_per_image"]
     for r in rows:
         assert [s for s, _ in r["curve"]] == [0, 2, 4] and 0.0 <= r["final"] <= 1.0 and r["eval_objects"] > 0
+    for r in rows:  # the final accuracy split by visible pixels and by camera: the bins cover every object
+        by = r["shape_by"]
+        assert sum(n for k, (_, n) in by.items() if k.endswith("px")) == by["front"][1] + by["wrist"][1] == r["eval_objects"]
+        acc = sum(a * n for k, (a, n) in by.items() if k in ("front", "wrist")) / r["eval_objects"]
+        assert abs(acc - r["final"]) < 1e-6
     assert "| shipped_frozen |" in capsys.readouterr().out
 
 

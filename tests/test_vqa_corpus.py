@@ -117,6 +117,22 @@ def corpus_dir(tmp_path_factory):
 
 
 @pytest.mark.mujoco
+@pytest.mark.subprocess
+def test_two_rendering_processes_write_the_same_corpus(corpus_dir, tmp_path):
+    """collect_vqa(workers=2): spawned processes render blocks of scenes, the parent writes them in order."""
+    import pyarrow.parquet as pq
+
+    one, _ = corpus_dir  # 12 scenes, one process
+    two = collect_vqa(n_scenes=12, out=tmp_path / "two", seed=3, image_size=32, heldout_fraction=0.25, progress=False,
+                      workers=2)
+    assert json.loads((tmp_path / "two" / "meta.json").read_text())["workers"] == 2 and two.n_scenes == 12
+    for name in ("scenes.parquet", "qa.parquet"):
+        assert pq.read_table(tmp_path / "two" / name).equals(pq.read_table(one / name)), name
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        collect_vqa(n_scenes=2, out=tmp_path / "bad", workers=0, progress=False)
+
+
+@pytest.mark.mujoco
 def test_corpus_round_trip(corpus_dir):
     out, summary = corpus_dir
     meta = json.loads((out / "meta.json").read_text())

@@ -36,6 +36,7 @@ pretrain:
   generate: true                # build the corpus with anchoralign.data.vqa.collect_vqa if missing
   n_scenes: 16000               # 15,000 train / 1,000 held-out scenes (~6 min to render at 128 px)
   corpus_seed: 0
+  corpus_workers: 2             # rendering processes (the same corpus for any count; fit() has not started the second rank yet)
   image_size: 128               # 64 px objects are ~5 px blobs; at 128 a mug's handle shows
   heldout_fraction: 0.0625
   train_split: train

@@ -52,21 +52,46 @@ def conv_stem_for(image_size: int) -> tuple[list[int], int]:
     return [16, 32, 64][-stages:] if stages <= 3 else [16] * (stages - 3) + [16, 32, 64], image_size // 8
 
 
+# Held-out objects by how many of their pixels the image shows (object_patch_weights keeps any with >= 6):
+# where the probe's errors are. Upper bounds of the bins, in pixels of the image.
+PIXEL_BINS = (32, 128, 512)
+CAMERA_NAMES = ("front", "wrist")
+
+
 def load_objects(corpus, n_scenes: int | None, grid: int):
-    """Images [M, 3, H, W] (front and wrist of each scene), weights [M, 8, P], shape and colour ids [M, 8]."""
+    """Images [M, 3, H, W] (front and wrist of each scene), weights [M, 8, P], shape and colour ids [M, 8],
+    and each object's visible pixels and camera index [M, 8]."""
     from anchoralign.data.vqa_patches import object_patch_weights
 
-    ims, ws, ys, cs = [], [], [], []
+    ims, ws, ys, cs, px, cam_ix = [], [], [], [], [], []
     for sid in corpus.scene_ids[:n_scenes]:
         img, seg, scene = corpus.images(sid), corpus.segmentation(sid), corpus.scene(sid)
-        for cam in ("front", "wrist"):
+        for ci, cam in enumerate(CAMERA_NAMES):
             w, y, c = object_patch_weights(seg[cam], scene, grid)
             ims.append(img[cam])
             ws.append(w)
             ys.append(y)
             cs.append(c)
+            px.append([int((seg[cam] == k + 1).sum()) for k in range(len(y))])  # instance k is label k + 1
+            cam_ix.append([ci] * len(y))
     x = torch.from_numpy(np.stack(ims)).permute(0, 3, 1, 2).float().div(255.0)
-    return x, torch.from_numpy(np.stack(ws)), torch.from_numpy(np.stack(ys)), torch.from_numpy(np.stack(cs))
+    return (x, torch.from_numpy(np.stack(ws)), torch.from_numpy(np.stack(ys)), torch.from_numpy(np.stack(cs)),
+            torch.tensor(px), torch.tensor(cam_ix))
+
+
+def breakdown(correct: torch.Tensor, pixels: torch.Tensor, camera: torch.Tensor) -> dict[str, tuple[float, int]]:
+    """Accuracy and object count per visible-pixel bin and per camera (objects the probe scores only)."""
+    out: dict[str, tuple[float, int]] = {}
+    lo = 0
+    for hi in (*PIXEL_BINS, None):
+        m = pixels >= lo if hi is None else (pixels >= lo) & (pixels < hi)
+        out[f">= {lo} px" if hi is None else f"{lo}-{hi - 1} px"] = (float(correct[m].float().mean()) if m.any() else float("nan"),
+                                                                    int(m.sum()))
+        lo = hi if hi is not None else lo
+    for ci, name in enumerate(CAMERA_NAMES):
+        m = camera == ci
+        out[name] = (float(correct[m].float().mean()) if m.any() else float("nan"), int(m.sum()))
+    return out
 
 
 def build_arm(arm: str, image_size: int, backbone: str | None = None):
@@ -99,8 +124,8 @@ def run_arm(arm: str, corpus_dir: str, steps: int, lr: float, batch: int, eval_e
     vision, projector = bb.vision_backbone, bb.projector
     tokens = bb.num_vision_tokens // bb.num_cameras
     grid = math.isqrt(tokens)  # objects are pooled over the LM's vision tokens (after any merge)
-    x, w, y, c = load_objects(train, train_scenes, grid)
-    xe, we, ye, ce = load_objects(held, eval_scenes, grid)
+    x, w, y, c, _, _ = load_objects(train, train_scenes, grid)
+    xe, we, ye, ce, pxe, came = load_objects(held, eval_scenes, grid)
     head = nn.Linear(projector.fc3.out_features, len(SHAPES) + len(COLOURS))  # [shape logits | colour logits]
     ns = len(SHAPES)
     params = list(head.parameters()) if frozen else [*vision.parameters(), *projector.parameters(), *head.parameters()]
@@ -111,7 +136,7 @@ def run_arm(arm: str, corpus_dir: str, steps: int, lr: float, batch: int, eval_e
     def logits(xb, wb):
         return head(wb @ projector(bb.merge_patches(vision(xb))))
 
-    def accuracy() -> tuple[float, list[float], float]:
+    def accuracy() -> tuple[float, list[float], float, dict]:
         vision.eval()
         with torch.no_grad():
             out = torch.cat([logits(xe[i:i + 64], we[i:i + 64]) for i in range(0, len(xe), 64)])
@@ -119,13 +144,14 @@ def run_arm(arm: str, corpus_dir: str, steps: int, lr: float, batch: int, eval_e
         pred, pred_c = out[..., :ns].argmax(-1), out[..., ns:].argmax(-1)
         seen = ye >= 0
         per = [float((pred[ye == k] == k).float().mean()) if (ye == k).any() else float("nan") for k in range(len(SHAPES))]
-        return float((pred[seen] == ye[seen]).float().mean()), per, float((pred_c[seen] == ce[seen]).float().mean())
+        return (float((pred[seen] == ye[seen]).float().mean()), per, float((pred_c[seen] == ce[seen]).float().mean()),
+                breakdown((pred == ye)[seen], pxe[seen], came[seen]))
 
     g = torch.Generator().manual_seed(0)
     curve, t_train = [], 0.0
     for step in range(steps + 1):
         if step % eval_every == 0 or step == steps:
-            acc, per, colour_acc = accuracy()
+            acc, per, colour_acc, by = accuracy()
             curve.append((step, acc))
             print(f"[{arm}] step {step}: object shape accuracy {acc:.1%}, colour {colour_acc:.1%}", flush=True)
         if step == steps:
@@ -141,7 +167,7 @@ def run_arm(arm: str, corpus_dir: str, steps: int, lr: float, batch: int, eval_e
         t_train += time.perf_counter() - t0
     return {"arm": arm, "patches_per_image": vision.num_patches, "tokens_per_image": tokens, "ms_per_step": 1000 * t_train / max(1, steps),
             "curve": curve, "final": curve[-1][1], "per_shape": dict(zip(SHAPES, per)), "colour": colour_acc,
-            "eval_objects": int((ye >= 0).sum())}
+            "eval_objects": int((ye >= 0).sum()), "shape_by": by}
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -170,6 +196,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"| {r['arm']} | {r['patches_per_image']} | {r['tokens_per_image']} | {r['ms_per_step']:.0f} | "
               + " | ".join(f"{a:.1%}" for _, a in r["curve"]) + " | "
               + " | ".join(f"{v:.0%}" for v in r["per_shape"].values()) + f" | {r['colour']:.1%} |")
+    print("\nfinal shape accuracy by the object's visible pixels and by camera (accuracy, objects)")
+    print("| arm | " + " | ".join(rows[0]["shape_by"]) + " |")
+    print("|---|" + "---:|" * len(rows[0]["shape_by"]))
+    for r in rows:
+        print(f"| {r['arm']} | " + " | ".join(f"{a:.1%} ({n})" for a, n in r["shape_by"].values()) + " |")
     return rows
 
 

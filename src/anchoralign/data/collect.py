@@ -404,10 +404,12 @@ def collect_metaworld_demos(n_episodes: int = 50, out: str | Path | None = None,
 
 
 def collect_vqa_corpus(n_scenes: int, out: str | Path | None = None, seed: int = 0, image_size: int = 64,
-                       heldout_fraction: float = 0.1, overwrite: bool = False, progress: bool = True) -> Any:
+                       heldout_fraction: float = 0.1, overwrite: bool = False, progress: bool = True,
+                       workers: int = 1) -> Any:
     """Validate, then hand over to the world's VQA renderer (`anchoralign.data.vqa.collect_vqa`)."""
     n_scenes = _positive_int("n_scenes", n_scenes)
     image_size = _positive_int("image_size", image_size)
+    workers = _positive_int("workers", workers)
     if not 0 <= float(heldout_fraction) < 1:
         raise CollectConfigError(f"heldout_fraction must be in [0, 1), got {heldout_fraction}")
     path = check_output_dir(out, overwrite, kind="vqa")
@@ -415,7 +417,7 @@ def collect_vqa_corpus(n_scenes: int, out: str | Path | None = None, seed: int =
 
     t0 = time.perf_counter()
     result = collect_vqa(n_scenes=n_scenes, out=path, seed=seed, image_size=image_size,
-                         heldout_fraction=heldout_fraction, overwrite=overwrite, progress=progress)
+                         heldout_fraction=heldout_fraction, overwrite=overwrite, progress=progress, workers=workers)
     summary = {"kind": "vqa", "out": str(path), "n_scenes": n_scenes, "wall_time_s": time.perf_counter() - t0}
     if is_dataclass(result):
         summary["result"] = asdict(result)
@@ -470,7 +472,8 @@ def run_collect(cfg: Mapping[str, Any]) -> Any:
         s = collect_vqa_corpus(n_scenes=cfg.get("n_scenes", 2000), out=cfg.get("out"), seed=cfg.get("seed", 0),
                                image_size=cfg.get("image_size", 64),
                                heldout_fraction=cfg.get("heldout_fraction", 0.1),
-                               overwrite=bool(cfg.get("overwrite", False)), progress=bool(cfg.get("progress", True)))
+                               overwrite=bool(cfg.get("overwrite", False)), progress=bool(cfg.get("progress", True)),
+                               workers=cfg.get("workers", 1))
         print(json.dumps(s, indent=2, default=str))
         return s
     raise CollectConfigError(f"kind={kind!r}: use kind=demos (scripted action demos) or kind=vqa (VQA corpus)")

@@ -109,6 +109,40 @@ def _prepare_out(out: str | Path, overwrite: bool) -> Path:
     return path
 
 
+# One VQA-rendering process's env (collect_vqa with workers > 1): built once per process by _vqa_worker_init.
+_VQA_WORKER: dict[str, Any] = {}
+
+
+def _vqa_env(image_size: int):
+    from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv
+
+    return TabletopEnv(TabletopConfig(image_size=int(image_size), n_objects=(2, 7), max_objects=8, cameras=CAMERAS))
+
+
+def _render_vqa_scene(env, i: int, seed: int, split: str, per_scene: dict[str, int] | None) -> tuple[dict, list[tuple]]:
+    """Scene `i` of a corpus: (its row of scenes.parquet, its (question, answer, qtype) triples). Everything it
+    draws comes from the generator seeded [seed, i], so a scene is the same whichever process renders it."""
+    from anchoralign.sim.tabletop.vqa import sample_vqa_scene, scene_questions
+
+    rng = np.random.default_rng([seed, i])
+    scene = sample_vqa_scene(rng)
+    obs = env.reset(i, scene=scene)
+    seg = env.render_segmentation()
+    row = {"scene_id": i, "split": split, "scene": json.dumps({**scene.to_dict(), "eef_pos": [float(v) for v in env.eef_pos]})}
+    for cam, col in zip(CAMERAS, SEG_COLUMNS):
+        row[cam], row[col] = encode_png(obs.images[cam]), encode_png(seg[cam])
+    return row, [(q.question, q.answer, q.qtype) for q in scene_questions(scene, env.eef_pos, rng, per_scene)]
+
+
+def _vqa_worker_init(image_size: int) -> None:
+    _VQA_WORKER["env"] = _vqa_env(image_size)
+
+
+def _vqa_worker_render(job: tuple[list[int], int, list[str], dict | None]) -> list[tuple[dict, list[tuple]]]:
+    ids, seed, splits, per_scene = job
+    return [_render_vqa_scene(_VQA_WORKER["env"], i, seed, sp, per_scene) for i, sp in zip(ids, splits)]
+
+
 def collect_vqa(
     n_scenes: int,
     out: str | Path,
@@ -118,20 +152,26 @@ def collect_vqa(
     overwrite: bool = False,
     progress: bool = True,
     per_scene: dict[str, int] | None = None,
+    workers: int = 1,
 ) -> VQASummary:
-    """Render `n_scenes` VQA scenes (front + wrist) and write the corpus folder `out`."""
+    """Render `n_scenes` VQA scenes (front + wrist) and write the corpus folder `out`. With `workers` > 1,
+    that many spawned processes render blocks of scenes (each its own OSMesa context) and this one writes
+    them in scene order: the same scenes, images and questions as one process writes (meta.json's wall
+    time and worker count aside)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     from tqdm import tqdm
 
-    from anchoralign.sim.tabletop import TabletopConfig, TabletopEnv, world_words
-    from anchoralign.sim.tabletop.vqa import QTYPES, sample_vqa_scene, scene_questions
+    from anchoralign.sim.tabletop import world_words
+    from anchoralign.sim.tabletop.vqa import QTYPES
 
     if isinstance(n_scenes, bool) or int(n_scenes) != n_scenes or n_scenes <= 0:
         raise ValueError(f"n_scenes must be a positive integer, got {n_scenes!r}")
     if not 0.0 <= float(heldout_fraction) < 1.0:
         raise ValueError(f"heldout_fraction must be in [0, 1), got {heldout_fraction}")
-    n_scenes, seed = int(n_scenes), int(seed)
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    n_scenes, seed, workers = int(n_scenes), int(seed), min(int(workers), int(n_scenes))
     path = _prepare_out(out, overwrite)
     tmp = path.with_name(path.name + ".partial")
     if tmp.exists():
@@ -141,30 +181,42 @@ def collect_vqa(
     t0 = time.perf_counter()
     n_held = int(round(n_scenes * float(heldout_fraction)))
     held = set(np.random.default_rng([seed, 7]).permutation(n_scenes)[:n_held].tolist())
-    env = TabletopEnv(TabletopConfig(image_size=int(image_size), n_objects=(2, 7), max_objects=8, cameras=CAMERAS))
+    splits_of = ["heldout" if i in held else "train" for i in range(n_scenes)]
     scenes = {k: [] for k in ("scene_id", "split", *CAMERAS, *SEG_COLUMNS, "scene")}
     qa = {k: [] for k in ("scene_id", "split", "question", "answer", "qtype")}
+
+    def _add(row: dict, questions: list[tuple]) -> None:
+        for k in scenes:
+            scenes[k].append(row[k])
+        for q, a, t in questions:
+            for k, v in zip(("scene_id", "split", "question", "answer", "qtype"), (row["scene_id"], row["split"], q, a, t)):
+                qa[k].append(v)
+
+    bar = tqdm(total=n_scenes, desc="vqa scenes", disable=not progress)
     try:
-        for i in tqdm(range(n_scenes), desc="vqa scenes", disable=not progress):
-            rng = np.random.default_rng([seed, i])
-            split = "heldout" if i in held else "train"
-            scene = sample_vqa_scene(rng)
-            obs = env.reset(i, scene=scene)
-            scenes["scene_id"].append(i)
-            scenes["split"].append(split)
-            seg = env.render_segmentation()
-            for cam, col in zip(CAMERAS, SEG_COLUMNS):
-                scenes[cam].append(encode_png(obs.images[cam]))
-                scenes[col].append(encode_png(seg[cam]))
-            scenes["scene"].append(json.dumps({**scene.to_dict(), "eef_pos": [float(v) for v in env.eef_pos]}))
-            for item in scene_questions(scene, env.eef_pos, rng, per_scene):
-                qa["scene_id"].append(i)
-                qa["split"].append(split)
-                qa["question"].append(item.question)
-                qa["answer"].append(item.answer)
-                qa["qtype"].append(item.qtype)
+        if workers == 1:
+            env = _vqa_env(image_size)
+            try:
+                for i in range(n_scenes):
+                    _add(*_render_vqa_scene(env, i, seed, splits_of[i], per_scene))
+                    bar.update(1)
+            finally:
+                env.close()
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            block = max(1, min(100, n_scenes // (4 * workers)))  # small blocks: progress, and no worker idles long at the end
+            jobs = [(list(range(a, min(a + block, n_scenes))), seed, splits_of[a:a + block], per_scene)
+                    for a in range(0, n_scenes, block)]
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_vqa_worker_init,
+                                     initargs=(int(image_size),)) as pool:
+                for rendered in pool.map(_vqa_worker_render, jobs):  # in submission order: scene order
+                    for r in rendered:
+                        _add(*r)
+                    bar.update(len(rendered))
     finally:
-        env.close()
+        bar.close()
 
     pq.write_table(
         pa.table(
@@ -206,6 +258,7 @@ def collect_vqa(
         "answers": {q: dict(c.most_common()) for q, c in answers.items()},
         "words": world_words(),
         "wall_time_s": round(wall, 2),
+        "workers": workers,
     }
     (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
     if path.exists():

@@ -34,9 +34,9 @@ from typing import Any
 
 import lightning as L
 import numpy as np
-from lightning.pytorch.utilities import rank_zero_only
 import torch
 from hydra.utils import instantiate
+from lightning.pytorch.utilities import rank_zero_only
 from torch import nn
 from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset
@@ -387,7 +387,7 @@ def ensure_corpus(pc) -> Path:
     rank_zero_print(f"[pretrain_vlm] generating the VQA corpus ({pc.n_scenes} scenes) into {path}")
     collect_vqa(n_scenes=int(pc.n_scenes), out=path, seed=int(pc.get("corpus_seed", 0)),
                 image_size=int(pc.get("image_size", 64)), heldout_fraction=float(pc.get("heldout_fraction", 0.1)),
-                overwrite=False)
+                overwrite=False, workers=int(pc.get("corpus_workers", 1)))
     return path
 
 
