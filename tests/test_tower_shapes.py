@@ -1,5 +1,6 @@
 """The towers' object-shape probe runs every arm on a small corpus and reports its curve."""
 
+import numpy as np
 import pytest
 
 from anchoralign.benchmarks.tower_shapes import ARMS, main
@@ -26,8 +27,11 @@ def test_every_arm_runs_and_reports(corpus, capsys):
         assert [s for s, _ in r["curve"]] == [0, 2, 4] and 0.0 <= r["final"] <= 1.0 and r["eval_objects"] > 0
     for r in rows:  # the final accuracy split by visible pixels and by camera: the bins cover every object
         by = r["shape_by"]
-        assert sum(n for k, (_, n) in by.items() if k.endswith("px")) == by["front"][1] + by["wrist"][1] == r["eval_objects"]
-        acc = sum(a * n for k, (a, n) in by.items() if k in ("front", "wrist")) / r["eval_objects"]
+        assert sum(v[1] for k, v in by.items() if k.endswith("px")) == by["front"][1] + by["wrist"][1] == r["eval_objects"]
+        for cam in ("front", "wrist"):  # the confusion matrix counts that camera's objects; its diagonal, the hits
+            conf = np.array(by[f"confusion_{cam}"])
+            assert conf.sum() == by[cam][1] and abs(np.trace(conf) / conf.sum() - by[cam][0]) < 1e-6
+        acc = sum(by[k][0] * by[k][1] for k in ("front", "wrist")) / r["eval_objects"]
         assert abs(acc - r["final"]) < 1e-6
     assert "| shipped_frozen |" in capsys.readouterr().out
 

@@ -144,8 +144,11 @@ def run_arm(arm: str, corpus_dir: str, steps: int, lr: float, batch: int, eval_e
         pred, pred_c = out[..., :ns].argmax(-1), out[..., ns:].argmax(-1)
         seen = ye >= 0
         per = [float((pred[ye == k] == k).float().mean()) if (ye == k).any() else float("nan") for k in range(len(SHAPES))]
-        return (float((pred[seen] == ye[seen]).float().mean()), per, float((pred_c[seen] == ce[seen]).float().mean()),
-                breakdown((pred == ye)[seen], pxe[seen], came[seen]))
+        by = breakdown((pred == ye)[seen], pxe[seen], came[seen])
+        for ci, cam in enumerate(CAMERA_NAMES):  # [true shape, predicted shape] counts per camera
+            m = seen & (came == ci)
+            by[f"confusion_{cam}"] = torch.bincount(ye[m] * ns + pred[m], minlength=ns * ns).reshape(ns, ns).tolist()
+        return (float((pred[seen] == ye[seen]).float().mean()), per, float((pred_c[seen] == ce[seen]).float().mean()), by)
 
     g = torch.Generator().manual_seed(0)
     curve, t_train = [], 0.0
@@ -196,11 +199,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"| {r['arm']} | {r['patches_per_image']} | {r['tokens_per_image']} | {r['ms_per_step']:.0f} | "
               + " | ".join(f"{a:.1%}" for _, a in r["curve"]) + " | "
               + " | ".join(f"{v:.0%}" for v in r["per_shape"].values()) + f" | {r['colour']:.1%} |")
+    bins = [k for k in rows[0]["shape_by"] if not k.startswith("confusion_")]
     print("\nfinal shape accuracy by the object's visible pixels and by camera (accuracy, objects)")
-    print("| arm | " + " | ".join(rows[0]["shape_by"]) + " |")
-    print("|---|" + "---:|" * len(rows[0]["shape_by"]))
+    print("| arm | " + " | ".join(bins) + " |")
+    print("|---|" + "---:|" * len(bins))
     for r in rows:
-        print(f"| {r['arm']} | " + " | ".join(f"{a:.1%} ({n})" for a, n in r["shape_by"].values()) + " |")
+        print(f"| {r['arm']} | " + " | ".join(f"{r['shape_by'][k][0]:.1%} ({r['shape_by'][k][1]})" for k in bins) + " |")
+    from anchoralign.sim.tabletop.vocabulary import SHAPES
+
+    for r in rows:
+        for cam in CAMERA_NAMES:
+            print(f"\n{r['arm']}, {cam} camera: objects by true shape (rows) and predicted shape (columns)")
+            print("| true \\ predicted | " + " | ".join(SHAPES) + " |")
+            print("|---|" + "---:|" * len(SHAPES))
+            for name, counts in zip(SHAPES, r["shape_by"][f"confusion_{cam}"]):
+                print(f"| {name} | " + " | ".join(str(v) for v in counts) + " |")
     return rows
 
 
