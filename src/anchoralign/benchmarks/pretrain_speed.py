@@ -37,11 +37,12 @@ ARMS = {  # name: (extra overrides, processes, threads)
 }
 
 
-def _train_script() -> Path:
-    script = Path(__file__).resolve().parents[3] / "train.py"
+def _train_script(path: str) -> Path:
+    """The repository's train.py (the arms run the command users type; a wheel does not ship it)."""
+    script = Path(path).expanduser().resolve()
     if not script.is_file():
-        raise SystemExit(f"{script} not found: run this benchmark from a checkout of the repository "
-                         "(pip install -e .), where train.py sits at the top")
+        raise SystemExit(f"--train-script {path}: no such file; run this benchmark from the top of a checkout of the "
+                         "repository, where train.py is, or pass --train-script PATH/train.py")
     return script
 
 
@@ -60,7 +61,7 @@ def _corpus(path: str | None, scenes: int, tmp: Path) -> tuple[Path, int]:
     return out, scenes
 
 
-def run_arm(name: str, corpus: Path, n_scenes: int, steps: int, stage: str, run_dir: Path) -> dict:
+def run_arm(name: str, corpus: Path, n_scenes: int, steps: int, stage: str, run_dir: Path, script: Path) -> dict:
     extra, _, threads = ARMS[name]
     if stage == "vqa":
         from anchoralign.models.backbones.tiny import tiny_vlm_asset_dir
@@ -68,7 +69,7 @@ def run_arm(name: str, corpus: Path, n_scenes: int, steps: int, stage: str, run_
         stage_args = [f"pretrain.init_from={tiny_vlm_asset_dir()}", "pretrain.tower_steps=0", "pretrain.warmup_steps=5"]
     else:  # the towers' stage from random weights (the last step is the LM's first: max_steps > tower_steps)
         stage_args = [f"pretrain.tower_steps={steps - 1}"]
-    args = [sys.executable, str(_train_script()), "+experiment=pretrain_vlm", *extra, *stage_args,
+    args = [sys.executable, str(script), "+experiment=pretrain_vlm", *extra, *stage_args,
             f"hydra.run.dir={run_dir}", f"pretrain.corpus_dir={corpus}", f"pretrain.n_scenes={n_scenes}",
             f"trainer.max_steps={steps}", "trainer.limit_val_batches=1", "pretrain.val_generate_items=8",
             "pretrain.max_eval_questions=32", "pretrain.progress=false", "callbacks.progress_bar=null", "logger=none",
@@ -91,17 +92,19 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--stage", choices=("vqa", "towers"), default="vqa")
     p.add_argument("--arms", default=",".join(ARMS))
     p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--train-script", default="train.py", help="the repository's train.py (default: in the working directory)")
     a = p.parse_args(argv)
     arms = parse_arms(a.arms, list(ARMS))
     if a.steps < 12:
         raise SystemExit(f"--steps {a.steps}: at least 12 (the first 5 steps of a stage are start-up and left out)")
+    script = _train_script(a.train_script)
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="pretrain_speed_") as tmp:
         corpus, n = _corpus(a.corpus, a.scenes, Path(tmp))
         for rep in range(a.repeats):
             for name in arms:
                 print(f"[{rep + 1}/{a.repeats}] {name}", flush=True)
-                rows.append(run_arm(name, corpus, n, a.steps, a.stage, Path(tmp) / f"{name}_{rep}"))
+                rows.append(run_arm(name, corpus, n, a.steps, a.stage, Path(tmp) / f"{name}_{rep}", script))
     base = rows[0]["scenes_per_s"]
     print(f"\ntiny VLM pretraining, stage {a.stage}, {a.steps} steps per arm, {os.cpu_count()} CPUs, corpus {corpus}")
     print(f"{'arm':<8} {'processes':>9} {'threads':>7} {'scenes/step':>11} {'s/step':>8} {'scenes/s':>9} {'vs first':>8}")
