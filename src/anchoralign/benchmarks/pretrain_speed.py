@@ -30,10 +30,10 @@ from pathlib import Path
 
 from anchoralign.benchmarks import parse_arms
 
-ARMS = {  # name: (extra overrides, processes, threads)
-    "1x1": (["trainer=default"], 1, 1),
-    "1x2": (["trainer=default", "pretrain.num_threads=2"], 1, 2),
-    "ddp2x1": (["trainer=ddp_cpu"], 2, 1),
+ARMS = {  # name: (extra overrides, torch threads per process); the processes are read back from metrics.json
+    "1x1": (["trainer=default"], 1),
+    "1x2": (["trainer=default", "pretrain.num_threads=2"], 2),
+    "ddp2x1": (["trainer=ddp_cpu"], 1),
 }
 
 
@@ -62,7 +62,7 @@ def _corpus(path: str | None, scenes: int, tmp: Path) -> tuple[Path, int]:
 
 
 def run_arm(name: str, corpus: Path, n_scenes: int, steps: int, stage: str, run_dir: Path, script: Path) -> dict:
-    extra, _, threads = ARMS[name]
+    extra, threads = ARMS[name]
     if stage == "vqa":
         from anchoralign.models.backbones.tiny import tiny_vlm_asset_dir
 

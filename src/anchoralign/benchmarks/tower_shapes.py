@@ -81,17 +81,15 @@ def load_objects(corpus, n_scenes: int | None, grid: int):
 
 def breakdown(correct: torch.Tensor, pixels: torch.Tensor, camera: torch.Tensor) -> dict[str, tuple[float, int]]:
     """Accuracy and object count per visible-pixel bin and per camera (objects the probe scores only)."""
-    out: dict[str, tuple[float, int]] = {}
-    lo = 0
-    for hi in (*PIXEL_BINS, None):
-        m = pixels >= lo if hi is None else (pixels >= lo) & (pixels < hi)
-        out[f">= {lo} px" if hi is None else f"{lo}-{hi - 1} px"] = (float(correct[m].float().mean()) if m.any() else float("nan"),
-                                                                    int(m.sum()))
-        lo = hi if hi is not None else lo
+    masks: dict[str, torch.Tensor] = {}
+    for lo, hi in zip((0, *PIXEL_BINS), (*PIXEL_BINS, None)):
+        if hi is None:
+            masks[f">= {lo} px"] = pixels >= lo
+        else:
+            masks[f"{lo}-{hi - 1} px"] = (pixels >= lo) & (pixels < hi)
     for ci, name in enumerate(CAMERA_NAMES):
-        m = camera == ci
-        out[name] = (float(correct[m].float().mean()) if m.any() else float("nan"), int(m.sum()))
-    return out
+        masks[name] = camera == ci
+    return {k: (float(correct[m].float().mean()) if m.any() else float("nan"), int(m.sum())) for k, m in masks.items()}
 
 
 def build_arm(arm: str, image_size: int, backbone: str | None = None):
